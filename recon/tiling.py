@@ -86,6 +86,19 @@ class TilingParams:
     interpolate_centers : move the section centres so that the subdivided surface's axis
         passes through them (Catmull-Clark pulls a bent tube toward its centre of
         curvature by about s^2 / (6 R) for sections s apart on a bend of radius R).
+    bifurcation_template : a joint of three branches whose squares cannot all be made faces
+        of their convex hull (two of them run side by side, as the iliac arteries leave the
+        aorta) gets the paper's bifurcation tiling instead: two hexagons over and under the
+        bifurcation plane, two quads on its flanks and one saddle quad in the crotch (see
+        :func:`_solve_template`), rather than being merged with its neighbours.
+    side_windows : a small side branch leaving a vessel that goes straight on through the
+        node (the renal or intercostal arteries of an aorta) grows out of one quad of the
+        through-going tube (a "window") instead of a joint patch: the tube keeps its own
+        sections across the node, so joints a few radii apart along a wide vessel need no
+        room between them (see :func:`_find_windows`).
+    side_max_ratio : largest side / through-vessel radius ratio that gets a window.
+    side_min_angle_deg : smallest angle between a window's side branch and the
+        through-going vessel.
     """
 
     sections: SectionParams = field(default_factory=SectionParams)
@@ -97,6 +110,10 @@ class TilingParams:
     interpolate_centers: bool = True
     round_caps: bool = True
     cap_rings: tuple = ((0.42, 0.92), (0.98, 0.58))
+    bifurcation_template: bool = True
+    side_windows: bool = True
+    side_max_ratio: float = 0.6
+    side_min_angle_deg: float = 25.0
 
 
 @dataclass
@@ -173,9 +190,53 @@ def _end_dir(graph: VascularGraph, bid: int, end: int) -> np.ndarray:
     return d / n if n > 0 else np.array([1.0, 0, 0])
 
 
-def _build_chains(graph: VascularGraph, params: TilingParams):
+def _find_windows(graph: VascularGraph, params: TilingParams, excluded=frozenset()) -> dict:
+    """Nodes where one small side branch leaves a vessel that goes straight on.
+
+    A node of three branch ends qualifies when two of them continue each other (turning
+    less than ``max_bend_deg``), the third is at most ``side_max_ratio`` of their radius
+    (medians of the branches) and leaves at least ``side_min_angle_deg`` away from the
+    through-going axis. Returns ``{node: {"trunk": (end_a, end_b), "side": end}}``
+    with ends as ``(branch id, 0 | -1)`` of :meth:`VascularGraph.incidence`.
+    """
+    if not params.side_windows:
+        return {}
+    inc = graph.incidence()
+    cos_lim = np.cos(np.radians(params.max_bend_deg))
+    sin_min = np.sin(np.radians(params.side_min_angle_deg))
+    out = {}
+    for n, ends in inc.items():
+        if len(ends) != 3 or n in excluded or len({b for b, _ in ends}) != 3:
+            continue
+        dirs = [_end_dir(graph, *e) for e in ends]
+        rmed = [float(np.median(graph.branches[b].radii)) for b, _ in ends]
+        best = None
+        for i in range(3):
+            for j in range(i + 1, 3):
+                c = -float(dirs[i] @ dirs[j])
+                if c >= cos_lim and (best is None or c > best[0]):
+                    best = (c, i, j)
+        if best is None:
+            continue
+        _, i, j = best
+        k = 3 - i - j
+        axis = dirs[j] - dirs[i]
+        axis /= max(np.linalg.norm(axis), 1e-300)
+        sin_side = float(np.sqrt(max(0.0, 1.0 - float(dirs[k] @ axis) ** 2)))
+        if rmed[k] <= params.side_max_ratio * min(rmed[i], rmed[j]) and sin_side >= sin_min:
+            out[n] = {"trunk": (ends[i], ends[j]), "side": ends[k]}
+    return out
+
+
+def _build_chains(graph: VascularGraph, params: TilingParams, windows=None):
+    windows = windows or {}
     inc = graph.incidence()
     passthrough = set()
+    partner: dict = {}  # (node, arriving end) -> leaving end, at window nodes
+    for n, w in windows.items():
+        a, b = w["trunk"]
+        partner[(n, a)], partner[(n, b)] = b, a
+        passthrough.add(n)
     cos_lim = np.cos(np.radians(params.max_bend_deg))
     for n, ends in inc.items():
         if len(ends) != 2:
@@ -199,11 +260,22 @@ def _build_chains(graph: VascularGraph, params: TilingParams):
             far = b.target if cur_end == 0 else b.source
             if far not in passthrough:
                 return pieces, far
-            nxt = [e for e in inc[far] if e not in used]
-            if not nxt:  # back at the start of a closed loop
+            arrive = (cur_b, -1 if cur_end == 0 else 0)
+            if far in windows:
+                nxt = [partner[(far, arrive)]] if (far, arrive) in partner else []
+                nxt = [e for e in nxt if e not in used]
+            else:
+                nxt = [e for e in inc[far] if e not in used]
+            if not nxt:  # back at the start of a closed loop, or a window's side end
                 return pieces, far
             cur_b, cur_end = nxt[0]
 
+    # window side branches first, so that each starts at its window
+    for n in sorted(windows):
+        e = windows[n]["side"]
+        if e not in used:
+            pieces, far = walk(n, *e)
+            chains.append(_Chain(pieces, n, far))
     for n in sorted(inc):
         if n in passthrough:
             continue
@@ -318,6 +390,138 @@ def _solve_offsets(sides, chains, K, params: TilingParams, samples: int = 160):
     return d, ok
 
 
+def _solve_template(sides, chains, K, samples: int = 160):
+    """Offsets and bifurcation frame for a three-branch joint tiled by the fixed template.
+
+    The two sides whose outward tangents are closest are the daughters, the third the
+    trunk. Daughter squares go where the daughters' centres are apart by 1.15 times the
+    sum of the squares' half-sides across the trunk axis (so the saddle quad between their
+    facing edges is not folded); the trunk square goes where both daughters' corner circles
+    are strictly on the joint side of its plane. Returns None when that needs more than
+    90 % of a chain, else ``{"sides", "d", "roles": (trunk, a, b), "s", "n"}`` with ``s``
+    from daughter b to daughter a across the trunk axis and ``n = T_trunk x s``.
+    """
+    geo = [_side_geom(chains[ci], side, 0.0) for ci, side in sides]
+    T0 = np.array([g[1] for g in geo])
+    cos = T0 @ T0.T
+    np.fill_diagonal(cos, -2.0)
+    ia, ib = np.unravel_index(int(np.argmax(cos)), cos.shape)
+    it = 3 - ia - ib
+    ct, st = sides[it]
+    tt = -geo[it][1]  # trunk axis pointing into the daughters
+    dmax = np.array([0.9 * chains[ci].curve.length for ci, _ in sides])
+    u = np.linspace(0.0, 1.0, samples)
+    A = _side_geom(chains[sides[ia][0]], sides[ia][1], u * min(dmax[ia], dmax[ib]))
+    B = _side_geom(chains[sides[ib][0]], sides[ib][1], u * min(dmax[ia], dmax[ib]))
+    rel = A[0] - B[0]
+    perp = rel - (rel @ tt)[:, None] * tt
+    sep = np.linalg.norm(perp, axis=1)
+    need = 1.15 * K * (A[2] + B[2])
+    okd = np.nonzero(sep >= need)[0]
+    if not len(okd):
+        return None
+    k = int(okd[0])
+    dd = float(u[k] * min(dmax[ia], dmax[ib]))
+    s_dir = perp[k] / sep[k]
+    n_dir = np.cross(tt, s_dir)
+    n_dir /= np.linalg.norm(n_dir)
+    # trunk: both daughter squares' corner circles in front of (below) the trunk square
+    Ct, Tt, Rt = _side_geom(chains[ct], st, u * dmax[it])
+    worst = np.full(samples, -np.inf)
+    for c, t, r in ((A[0][k], A[1][k], A[2][k]), (B[0][k], B[1][k], B[2][k])):
+        rho = K * np.sqrt(2.0) * r
+        ext = rho * np.sqrt(np.clip(1.0 - (Tt @ t) ** 2, 0.0, 1.0))
+        worst = np.maximum(worst, np.einsum("ij,ij->i", c[None, :] - Ct, Tt) + ext + 0.05 * rho)
+    okt = np.nonzero(worst < 0)[0]
+    if not len(okt):
+        return None
+    d = np.zeros(3)
+    d[ia] = d[ib] = dd
+    d[it] = float(u[int(okt[0])] * dmax[it])
+    return {"sides": tuple(sides), "d": d, "roles": (int(it), int(ia), int(ib)), "s": s_dir, "n": n_dir}
+
+
+def _template_has_room(tp, chains) -> bool:
+    """Whether each chain of a template keeps room for its tube with the offset at its
+    other end as it stands."""
+    for (ci, side), di in zip(tp["sides"], tp["d"]):
+        ch = chains[ci]
+        other = ch.d1 if side == 0 else ch.d0
+        if (ch.end if side == 0 else ch.start) == (ch.start if side == 0 else ch.end):
+            return False
+        r = float(ch.curve.radius(0.5 * ch.curve.length))
+        if di + other > ch.curve.length - 0.25 * r:
+            return False
+    return True
+
+
+def _template_patch(V, chains, tp):
+    """The template's five polygons (global vertex ids), oriented against the tube quads."""
+    it, ia, ib = tp["roles"]
+    s_dir, n_dir = tp["s"], tp["n"]
+    lab, req = {}, []
+    for role, i in (("t", it), ("a", ia), ("b", ib)):
+        ci, side = tp["sides"][i]
+        ring = chains[ci].ring[0] if side == 0 else chains[ci].ring[-1]
+        c = V[ring].mean(axis=0)
+        for v in ring:
+            key = (role, "+" if (V[v] - c) @ s_dir > 0 else "-", "+" if (V[v] - c) @ n_dir > 0 else "-")
+            if key in lab:
+                return None
+            lab[key] = int(v)
+        for j in range(4):  # the direction in which the patch must use each ring edge
+            a, b = int(ring[j]), int(ring[(j + 1) % 4])
+            req.append((b, a) if side == 0 else (a, b))
+    L = lambda *k: lab[k]  # noqa: E731
+    polys = [
+        [L("t", "+", "+"), L("t", "-", "+"), L("b", "-", "+"), L("b", "+", "+"), L("a", "-", "+"), L("a", "+", "+")],
+        [L("t", "+", "+"), L("a", "+", "+"), L("a", "+", "-"), L("t", "+", "-")],
+        [L("t", "+", "-"), L("a", "+", "-"), L("a", "-", "-"), L("b", "+", "-"), L("b", "-", "-"), L("t", "-", "-")],
+        [L("t", "-", "+"), L("t", "-", "-"), L("b", "-", "-"), L("b", "-", "+")],
+        [L("a", "-", "+"), L("b", "+", "+"), L("b", "+", "-"), L("a", "-", "-")],
+    ]
+    want = set(req)
+    out = []
+    for p in polys:
+        e = set(zip(p, p[1:] + p[:1]))
+        if e & want:
+            out.append(p)
+        elif {(b, a) for a, b in e} & want:
+            out.append(p[::-1])
+        else:
+            return None
+    # every edge of the patch used once each way (ring edges once, against the tubes)
+    used = [e for p in out for e in zip(p, p[1:] + p[:1])]
+    if len(set(used)) != len(used) or not want <= set(used):
+        return None
+    inner = set(used) - want
+    if any((b, a) not in inner for a, b in inner):
+        return None
+    return [np.asarray(p, np.int64) for p in out]
+
+
+def _apply_frame_constraints(chains, constraints) -> None:
+    """Up-vectors that must hold at chain ends (mod the square's 90 degrees): RMF from one
+    end; with both ends fixed, the residual twist is spread along the chain."""
+    for ci, want in constraints.items():
+        ch = chains[ci]
+        if 0 in want:
+            ups = rotation_minimizing_ups(ch.centers, ch.tangents, want[0])
+        else:
+            ups = rotation_minimizing_ups(ch.centers[::-1], ch.tangents[::-1], want[1])[::-1]
+        if 0 in want and 1 in want:
+            t1, u1 = ch.tangents[-1], ups[-1]
+            w1 = np.cross(t1, u1)
+            tgt = want[1] - (want[1] @ t1) * t1
+            phi = float(np.arctan2(tgt @ w1, tgt @ u1))
+            resid = phi - np.round(phi / (np.pi / 2)) * (np.pi / 2)
+            x = np.asarray(ch.x, float)
+            frac = (x - x[0]) / max(x[-1] - x[0], 1e-300)
+            ang = resid * frac
+            ups = ups * np.cos(ang)[:, None] + np.cross(ch.tangents, ups) * np.sin(ang)[:, None]
+        ch.ups = ups
+
+
 def _hull_patch(points: np.ndarray, squares: list[np.ndarray], scale: float):
     """Convex hull of the joint squares' corners minus the squares: planar polygons (global ids).
 
@@ -389,15 +593,96 @@ def select_trunk(in_dir, in_radius, candidates, *, lam: float = 0.5) -> int:
 
 
 # --------------------------------------------------------------------------- main
+class _WindowRetry(Exception):
+    """A side window that cannot be built; the node is tiled as an ordinary joint."""
+
+    def __init__(self, node, why: str):
+        super().__init__(node, why)
+        self.node, self.why = node, why
+
+
 def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
                open_ends: bool = False) -> BaseMesh:
     """Build the L0 base mesh of ``graph`` (validated, mm). See the module docstring."""
+    excluded: set = set()
+    refused: dict = {}
+    while True:
+        windows = _find_windows(graph, params, frozenset(excluded))
+        try:
+            bm = _tile(graph, params, open_ends, windows)
+        except _WindowRetry as e:
+            excluded.add(e.node)
+            refused[int(e.node)] = e.why
+            continue
+        bm.info["side_windows"] = len(windows)
+        bm.info["side_windows_refused"] = refused
+        return bm
+
+
+def _window_geometry(graph, chains, windows, K):
+    """Per window: side chain, trunk chain, the node's arc position on the trunk, the side's
+    start offset (its first square clear of the trunk's tube) and the window half-length."""
+    out = {}
+    for n, w in windows.items():
+        sb, se = w["side"]
+        side = [ci for ci, ch in enumerate(chains) if ch.start == n and not ch.closed
+                and ch.pieces[0].branch == sb and ch.pieces[0].forward == (se == 0)]
+        if not side or any(ch.end == n and ch.pieces[-1].branch == sb for ch in chains):
+            raise _WindowRetry(n, "side chain")
+        cs = side[0]
+        tb, te = w["trunk"][0]
+        trunk = None
+        for ci, ch in enumerate(chains):
+            for pc in ch.pieces:
+                if pc.branch == tb and ci != cs:
+                    at_source = te == 0
+                    trunk = (ci, (pc.s0 if pc.forward else pc.s1) if at_source else (pc.s1 if pc.forward else pc.s0))
+        if trunk is None or chains[trunk[0]].closed:
+            raise _WindowRetry(n, "trunk chain")
+        ct, s_n = trunk
+        tc, sc = chains[ct].curve, chains[cs].curve
+        C, T, R = tc.position(s_n), tc.tangent(s_n), float(tc.radius(s_n))
+        u = np.linspace(0.0, 0.8 * sc.length, 200)
+        P, Ts, r = sc.position(u), sc.tangent(u), sc.radius(u)
+        rel = P - C
+        radial = rel - (rel @ T)[:, None] * T
+        D = np.linalg.norm(radial, axis=1)
+        e_r = radial / np.maximum(D, 1e-300)[:, None]
+        rho = K * np.sqrt(2.0) * r
+        extent = rho * np.sqrt(np.clip(1.0 - np.einsum("ij,ij->i", Ts, e_r) ** 2, 0.0, 1.0))
+        clear = D - extent >= K * np.sqrt(2.0) * R + 0.25 * rho
+        if not clear.any():
+            raise _WindowRetry(n, "side never clears the trunk")
+        i0 = int(np.argmax(clear))
+        half = 1.1 * float(rho[i0])
+        out[n] = {"side": cs, "trunk": ct, "s": float(s_n), "d0": float(u[i0]), "half": half}
+    # windows on one vessel must not overlap
+    by_trunk: dict = {}
+    for n, g in out.items():
+        by_trunk.setdefault(g["trunk"], []).append((g["s"], n))
+    for ct, lst in by_trunk.items():
+        lst.sort()
+        for (s1, n1), (s2, n2) in zip(lst[:-1], lst[1:]):
+            f = (s2 - s1) / (1.25 * (out[n1]["half"] + out[n2]["half"]))
+            if f < 0.55:
+                raise _WindowRetry(n2, "overlapping windows")
+            if f < 1.0:  # narrower windows (the side's funnel then tapers a little less)
+                out[n1]["half"] *= f
+                out[n2]["half"] *= f
+    return out
+
+
+def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: dict) -> BaseMesh:
     K = square_scale(params.design_level)
-    chains, passthrough = _build_chains(graph, params)
+    chains, passthrough = _build_chains(graph, params, windows)
     for ch in chains:
         ch.curve = _chain_curve(graph, ch, params)
         if ch.closed:
             _closed_curve_fix(ch.curve)
+    win = _window_geometry(graph, chains, windows, K)
+    win_side = {g["side"]: n for n, g in win.items()}
+    for g in win.values():
+        chains[g["side"]].d0 = g["d0"]
     inc = graph.incidence()
     joint_nodes = [n for n, e in inc.items() if len(e) >= 2 and n not in passthrough]
     # chain sides at each joint node
@@ -439,14 +724,23 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
         return True
 
     solved: dict = {}
+    templ: dict = {}  # cluster id -> bifurcation template (see _solve_template)
     for _round in range(len(chains) + 1):
         clusters = current_clusters()
         bad = []
         for cid, sides in clusters.items():
             key = tuple(sides)
             if key not in solved:
-                solved[key] = _solve_offsets(sides, chains, K, params)
-            d, ok = solved[key]
+                d, ok = _solve_offsets(sides, chains, K, params)
+                tp = None
+                if not ok and len(sides) == 3 and params.bifurcation_template:
+                    tp = _solve_template(sides, chains, K)
+                solved[key] = (d, ok, tp)
+            d, ok, tp = solved[key]
+            templ.pop(cid, None)
+            if not ok and tp is not None and _template_has_room(tp, chains):
+                d, ok = tp["d"], True
+                templ[cid] = tp
             for (ci, side), di in zip(sides, d):
                 if side == 0:
                     chains[ci].d0 = di
@@ -494,6 +788,8 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
     # loops shorter than their joints): offsets are clamped to leave room for every tube and
     # the joint is patched by the funnel construction of _funnel_patch
     fallback = {cid for cid in bad if cid in current_clusters()}
+    live = current_clusters()
+    templ = {cid: tp for cid, tp in templ.items() if cid in live and tuple(live[cid]) == tp["sides"]}
     for ci, ch in enumerate(chains):
         if ci in contracted or ch.closed or ch.start not in cparent or ch.end not in cparent:
             continue
@@ -505,6 +801,9 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
             fallback |= {cfind(ch.start), cfind(ch.end)}
     info["funnel_joints"] = len(fallback)
     info["swallowed_branches"] = sorted(int(p.branch) for ci in swallowed for p in chains[ci].pieces)
+    for n, g in win.items():
+        if g["trunk"] in contracted or g["side"] in contracted:
+            raise _WindowRetry(n, "chain merged into a joint")
     # ----------------------------------------------------------------- sections
     sp = params.sections
     conv = []
@@ -524,6 +823,18 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
             x, inf = distribute(ch.curve, a, b, sp)
         conv.append(inf["converged"])
         x = _drop_overlapping(ch.curve, x, K, closed=ch.closed)
+        for n, g in win.items():
+            if g["trunk"] != ci:
+                continue
+            h = g["half"]
+            lo, hi = g["s"] - h, g["s"] + h
+            if lo < x[0] + 0.3 * h or hi > x[-1] - 0.3 * h:
+                raise _WindowRetry(n, "no room on the trunk")
+            keep = np.abs(x - g["s"]) > 1.6 * h
+            x = np.unique(np.concatenate([x[keep], [x[0], x[-1], lo, hi]]))
+            g["lo"] = lo
+        if ci in win_side and x[0] >= x[-1]:
+            raise _WindowRetry(win_side[ci], "side too short")
         ch.x = x
         ch.centers = ch.curve.position(x)
         if params.interpolate_centers:
@@ -535,11 +846,32 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
     info["broyden_runs"] = len(conv)
     # ----------------------------------------------------------------- frames (TileTree order)
     _propagate_frames(graph, chains, contracted, cfind, cparent, params, info)
+    constraints: dict = {}
+    for n, g in win.items():
+        # the side's squares start with edges along and across the through-going vessel
+        side = chains[g["side"]]
+        t_trunk = chains[g["trunk"]].curve.tangent(g["s"])
+        t0 = side.tangents[0]
+        up0 = t_trunk - (t_trunk @ t0) * t0
+        if np.linalg.norm(up0) < 1e-9:
+            raise _WindowRetry(n, "side along trunk")
+        constraints.setdefault(g["side"], {})[0] = up0 / np.linalg.norm(up0)
+    templ = {cid: tp for cid, tp in templ.items() if cid not in fallback}
+    for tp in templ.values():
+        # every square at a template joint with edges along the bifurcation plane
+        for ci, side in tp["sides"]:
+            t = chains[ci].tangents[0] if side == 0 else chains[ci].tangents[-1]
+            u = tp["n"] - (tp["n"] @ t) * t
+            if np.linalg.norm(u) > 1e-9:
+                constraints.setdefault(ci, {})[side] = u / np.linalg.norm(u)
+    _apply_frame_constraints(chains, constraints)
+    info["bifurcation_templates"] = len(templ)
     if not open_ends and params.round_caps:
         for ci, ch in enumerate(chains):
             if ci in contracted or ch.closed:
                 continue
-            _add_round_caps(ch, ch.start not in cparent, ch.end not in cparent, params.cap_rings)
+            _add_round_caps(ch, ch.start not in cparent and ci not in win_side, ch.end not in cparent,
+                            params.cap_rings)
     # ----------------------------------------------------------------- vertices and faces
     verts: list[np.ndarray] = []
     quad_blocks: list[np.ndarray] = []
@@ -564,8 +896,24 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
         bids = np.asarray(_piece_branch_at(ch, 0.5 * (ch.x[:-1] + ch.x[1:])), dtype=np.int64)
         r0, r1 = ch.ring[:-1], ch.ring[1:]
         rn0, rn1 = np.roll(r0, -1, axis=1), np.roll(r1, -1, axis=1)
-        quad_blocks.append(np.stack([r0, rn0, rn1, r1], axis=2).reshape(-1, 4))
-        quad_branch.append(np.repeat(bids, 4))
+        blk = np.stack([r0, rn0, rn1, r1], axis=2).reshape(-1, 4)
+        bq = np.repeat(bids, 4)
+        keep = np.ones(len(blk), bool)
+        for n, g in win.items():
+            if g["trunk"] != ci:
+                continue
+            # the tube quad between the window's two rings that faces the side branch
+            i = int(np.argmin(np.abs(ch.x - g["lo"])))
+            side_c = chains[g["side"]].curve.position(g["d0"])
+            t = ch.curve.tangent(g["s"])
+            e = side_c - ch.curve.position(g["s"])
+            e = e - (e @ t) * t
+            mid = corners[i] + np.roll(corners[i], -1, axis=0) + corners[i + 1] + np.roll(corners[i + 1], -1, axis=0)
+            j = int(np.argmax((0.25 * mid - 0.5 * (ch.centers[i] + ch.centers[i + 1])) @ e))
+            keep[4 * i + j] = False
+            g["window"] = blk[4 * i + j].copy()
+        quad_blocks.append(blk[keep])
+        quad_branch.append(bq[keep])
         if ch.closed:
             r0, r1 = ch.ring[-1], np.roll(ch.ring[0], -ch.shift)
             bl = _piece_branch_at(ch, np.array([0.5 * (ch.x[-1] + ch.curve.length)]))[0]
@@ -577,7 +925,7 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
             continue
         # caps at graph ends
         for side, node in ((0, ch.start), (1, ch.end)):
-            if node in cparent or (side == 0 and False):
+            if node in cparent or (side == 0 and ci in win_side):
                 continue
             if open_ends:
                 continue
@@ -586,6 +934,17 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
             fb.append(ch.pieces[0].branch if side == 0 else ch.pieces[-1].branch)
             fn.append(node)
     V = np.concatenate(verts) if verts else np.zeros((0, 3))
+    # side windows: the window quad's loop (outward, like the tube quad it replaces) joined to
+    # the side's first square by four quads, corners matched by the least-distance rotation
+    for n, g in win.items():
+        W, S = g["window"], chains[g["side"]].ring[0]
+        k = int(np.argmin([np.sum((V[np.roll(W, -k)] - V[S]) ** 2) for k in range(4)]))
+        Wk = np.roll(W, -k)
+        for j in range(4):
+            jn = (j + 1) % 4
+            faces.append(np.array([Wk[j], Wk[jn], S[jn], S[j]]))
+            fb.append(chains[g["side"]].pieces[0].branch)
+            fn.append(n)
     # joint patches
     clusters: dict[int, list[tuple[int, int]]] = {}
     for n in joint_nodes:
@@ -612,6 +971,15 @@ def tile_graph(graph: VascularGraph, *, params: TilingParams = TilingParams(),
             squares.append(np.arange(len(ids), len(ids) + 4))
             ids.extend(ring.tolist())
         ids = np.asarray(ids)
+        if cid in templ:
+            tpolys = _template_patch(V, chains, templ[cid])
+            if tpolys is not None:
+                for p in tpolys:
+                    faces.append(p)
+                    fb.append(-1)
+                    fn.append(cid)
+                continue
+            info["bifurcation_templates"] -= 1
         polys = None if cid in fallback else _hull_patch(V[ids], squares, scale)
         if polys is None:
             info["funnel_joints"] += cid not in fallback
