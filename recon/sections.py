@@ -37,6 +37,11 @@ class SectionParams:
     smooth_sigma_radii : Gaussian smoothing of the raw centerline before meshing,
         as a multiple of the local mean radius (0 = none); ends stay fixed.
     min_spacing_mm : lower bound of the section spacing.
+    min_bend_radii : smallest bend radius of the smoothed centerline, in local vessel radii
+        (0 = no limit). A tube bent tighter than its own radius folds onto itself; hand-
+        traced skeletons (BraVa's SWC) have such kinks between consecutive points. Where
+        the curvature at the vessel's scale exceeds the limit, the centerline is smoothed
+        further there, a few passes at most.
     """
 
     alpha: float = 1.0
@@ -45,6 +50,7 @@ class SectionParams:
     tol: float = 1e-6
     smooth_sigma_radii: float = 1.0
     min_spacing_mm: float = 0.05
+    min_bend_radii: float = 1.5
 
 
 @dataclass
@@ -73,7 +79,8 @@ class Curve:
     smoothed by a Gaussian along the arc (end points kept in place).
     """
 
-    def __init__(self, points, radii, *, smooth_sigma_radii: float = 0.0, closed: bool = False):
+    def __init__(self, points, radii, *, smooth_sigma_radii: float = 0.0, closed: bool = False,
+                 min_bend_radii: float = 0.0):
         p = np.asarray(points, dtype=np.float64)
         r = np.asarray(radii, dtype=np.float64)
         self.closed = closed
@@ -111,6 +118,40 @@ class Curve:
         self._h = max(float(np.median(np.diff(su))), 1e-9)
         # curvature at the scale of the vessel: turning of the tangent over +-r
         # (a raw skeleton's voxel-scale kinks are noise, not geometry)
+        self.k = self._scaled_curvature()
+        if min_bend_radii > 0 and len(self.s) > 4:
+            self._limit_bends(min_bend_radii)
+
+    def _limit_bends(self, c: float, passes: int = 30) -> None:
+        """Smooth further where the bend radius is under ``c`` local radii (ends kept)."""
+        from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+
+        mode = "wrap" if self.closed else "nearest"
+        for _ in range(passes):
+            h = float(np.median(np.diff(self.s)))
+            sig = max(float(np.mean(self.r)) / h, 0.5)
+            t = self._tangents_at_samples()
+            ds = np.maximum(np.gradient(self.s), 1e-12)
+            k = np.linalg.norm(np.gradient(t, axis=0), axis=1) / ds
+            k = gaussian_filter1d(k, 0.5 * sig, mode=mode)
+            excess = k * self.r * c
+            if not self.closed:
+                excess[:2] = excess[-2:] = 0.0
+            if float(excess.max()) <= 1.0:
+                break
+            w = maximum_filter1d((excess > 1.0).astype(float), size=int(4 * sig) + 1, mode=mode)
+            w = np.clip(gaussian_filter1d(w, sig, mode=mode) * 1.5, 0.0, 1.0)
+            if not self.closed:
+                w[0] = w[-1] = 0.0
+            g = gaussian_filter1d(self.p, sig, axis=0, mode=mode)
+            self.p = self.p + w[:, None] * (g - self.p)
+            seg = np.linalg.norm(np.diff(self.p, axis=0), axis=1)
+            self.s = np.concatenate([[0.0], np.cumsum(seg)])
+            if self.closed:
+                self.length = float(self.s[-1] + np.linalg.norm(self.p[0] - self.p[-1]))
+            else:
+                self.length = float(self.s[-1])
+            self._h = max(float(np.median(np.diff(self.s))), 1e-9)
         self.k = self._scaled_curvature()
 
     def _scaled_curvature(self) -> np.ndarray:

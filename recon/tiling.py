@@ -309,7 +309,8 @@ def _chain_curve(graph: VascularGraph, ch: _Chain, params: TilingParams) -> Curv
     R = np.concatenate(rad)
     if ch.closed:
         P, R = P[:-1], R[:-1]
-    curve = Curve(P, R, smooth_sigma_radii=params.sections.smooth_sigma_radii, closed=ch.closed)
+    curve = Curve(P, R, smooth_sigma_radii=params.sections.smooth_sigma_radii, closed=ch.closed,
+                  min_bend_radii=params.sections.min_bend_radii)
     if ch.closed:
         # closed curve: the resampled polyline does not repeat its first point
         curve.length = float(curve.s[-1] + np.linalg.norm(curve.p[0] - curve.p[-1]))
@@ -838,7 +839,7 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
         ch.x = x
         ch.centers = ch.curve.position(x)
         if params.interpolate_centers:
-            ch.centers = _interpolating_controls(ch.centers, closed=ch.closed)
+            ch.centers = _interpolating_controls(ch.centers, closed=ch.closed, radii=ch.curve.radius(x))
         ch.radii = ch.curve.radius(x)
         t = ch.curve.tangent(x)
         ch.tangents = t
@@ -1109,12 +1110,26 @@ def _add_round_caps(ch: _Chain, at_start: bool, at_end: bool, rings) -> None:
             ch.ups = np.vstack([ch.ups, np.tile(u, (n, 1))])
 
 
-def _interpolating_controls(c: np.ndarray, *, closed: bool) -> np.ndarray:
+def _interpolating_controls(c: np.ndarray, *, closed: bool, radii=None, max_shift_radii: float = 0.3) -> np.ndarray:
     """Control points whose cubic B-spline (the Catmull-Clark limit along a tube) passes
     through the points ``c`` (m, 3): solve (p[i-1] + 4 p[i] + p[i+1]) / 6 = c[i].
 
-    Open chains keep their first and last points (they meet joints and caps).
+    Open chains keep their first and last points (they meet joints and caps). With
+    ``radii``, no control moves more than ``max_shift_radii`` radii from its point: at
+    kinks with unevenly spaced sections the exact solution oscillates from section to
+    section and folds the tube.
     """
+    out = _interpolating_solve(c, closed=closed)
+    if radii is not None:
+        d = out - c
+        n = np.linalg.norm(d, axis=1)
+        lim = max_shift_radii * np.asarray(radii, float)
+        f = np.where(n > lim, lim / np.maximum(n, 1e-300), 1.0)
+        out = c + d * f[:, None]
+    return out
+
+
+def _interpolating_solve(c: np.ndarray, *, closed: bool) -> np.ndarray:
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 

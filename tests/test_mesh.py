@@ -189,25 +189,18 @@ def test_whole_brain_brava_tree(shared_data):
     assert s.report["per_level"]["L2"]["genus"] == [0]
 
 
-@pytest.mark.xfail(reason="found in session 2 (and with the tiling before side windows too): five thin "
-                          "(r 0.5 mm) BraVa tubes (branches 27, 44, 90, 140, 146) fold onto themselves at L1 "
-                          "at tight bends; the sibling-contact pairs below still hold", strict=False)
 @pytest.mark.slow
-def test_whole_brain_brava_intersects_only_where_the_skeleton_nearly_touches(shared_data):
-    from scipy.spatial.distance import cdist
-
+def test_whole_brain_brava_does_not_intersect_itself(shared_data):
+    """2541 hand-traced nodes with kinks of up to 96 degrees between points 1.3 mm apart on
+    0.5 mm vessels, and sibling tubes within 0.41 mm of touching: no triangle of L1 or L2
+    crosses another (the bend limit and the bounded section-centre interpolation)."""
     from recon.polymesh import self_intersecting_pairs
 
     g = read_graph(shared_data / "brava" / "P1_whole_brain_BraVa.swc")
-    s = mesh_graph(g, levels=1)
-    pairs = self_intersecting_pairs(s.final)
-    _, fidx = s.final.triangulate()
-    fb = s.final.face_branch[fidx[pairs]]
-    for a, b in {tuple(sorted(map(int, p))) for p in fb}:
-        assert a != b and a >= 0 and b >= 0, "a tube or joint cuts itself"
-        ba, bb = g.branches[a], g.branches[b]
-        gap = cdist(ba.points, bb.points) - (ba.radii[:, None] + bb.radii[None, :])
-        assert gap.min() < 0.5, f"branches {a} and {b} are {gap.min():.2f} mm apart yet intersect"
+    s = mesh_graph(g, levels=2)
+    _assert_valid(s, g)
+    for k in (1, 2):
+        assert len(self_intersecting_pairs(s.levels[k])) == 0, f"L{k} intersects itself"
 
 
 # ---------------------------------------------------------------- CLI
@@ -328,4 +321,25 @@ def test_side_by_side_daughters_get_the_bifurcation_template():
     _assert_valid(s, g)
     t = s.report["tiling"]
     assert t["bifurcation_templates"] == 1 and t["clusters_merged"] == 0 and t["funnel_joints"] == 0, t
+    assert self_intersections(s.final) == 0
+
+
+@pytest.mark.parametrize("kink_deg", [60, 100, 140])
+def test_a_kinked_thin_tube_does_not_fold(kink_deg):
+    """A hand-traced centreline turning sharply between two points 1.3 mm apart (r 0.5 mm)."""
+    from recon.graph import VascularGraph
+
+    a = np.radians(kink_deg)
+    pts = [np.array([0.0, 0.0, 0.0])]
+    for i in range(8):
+        pts.append(pts[-1] + [1.3, 0.0, 0.0])
+    d = np.array([np.cos(a), np.sin(a), 0.0])
+    for i in range(8):
+        pts.append(pts[-1] + 1.3 * d)
+    P = np.array(pts)
+    g = VascularGraph()
+    u, v = g.add_node(P[0]), g.add_node(P[-1])
+    g.add_branch(u, v, P, 0.5)
+    s = mesh_graph(g, levels=2)
+    _assert_valid(s, g)
     assert self_intersections(s.final) == 0
