@@ -86,16 +86,20 @@ class TilingParams:
     interpolate_centers : move the section centres so that the subdivided surface's axis
         passes through them (Catmull-Clark pulls a bent tube toward its centre of
         curvature by about s^2 / (6 R) for sections s apart on a bend of radius R).
-    bifurcation_template : a joint of three branches whose squares cannot all be made faces
-        of their convex hull (two of them run side by side, as the iliac arteries leave the
-        aorta) gets the paper's bifurcation tiling instead: two hexagons over and under the
-        bifurcation plane, two quads on its flanks and one saddle quad in the crotch (see
-        :func:`_solve_template`), rather than being merged with its neighbours.
+    bifurcation_template : a joint of three branches gets the paper's bifurcation tiling: two
+        hexagons over and under the bifurcation plane, two quads on its flanks and one saddle
+        quad in the crotch (see :func:`_solve_template`), wherever it needs no more room than
+        the convex-hull joint, and wherever the hull cannot separate the squares at all (two
+        daughters that run side by side, as the iliac arteries leave the aorta) rather than
+        merging the joint with its neighbours. Its saddle follows the crotch where the hull
+        spans a convex web.
     side_windows : a small side branch leaving a vessel that goes straight on through the
         node (the renal or intercostal arteries of an aorta) grows out of one quad of the
         through-going tube (a "window") instead of a joint patch: the tube keeps its own
         sections across the node, so joints a few radii apart along a wide vessel need no
         room between them (see :func:`_find_windows`).
+    window_inset : a window wider than this many times the side's square corner radius gets
+        an inset quad of that size in its own plane (4 more quads) for the side to start from.
     side_max_ratio : largest side / through-vessel radius ratio that gets a window.
     side_min_angle_deg : smallest angle between a window's side branch and the
         through-going vessel.
@@ -112,6 +116,7 @@ class TilingParams:
     cap_rings: tuple = ((0.42, 0.92), (0.98, 0.58))
     bifurcation_template: bool = True
     side_windows: bool = True
+    window_inset: float = 1.3
     side_max_ratio: float = 0.6
     side_min_angle_deg: float = 25.0
 
@@ -734,12 +739,17 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
             if key not in solved:
                 d, ok = _solve_offsets(sides, chains, K, params)
                 tp = None
-                if not ok and len(sides) == 3 and params.bifurcation_template:
+                if len(sides) == 3 and params.bifurcation_template:
                     tp = _solve_template(sides, chains, K)
+                    if ok and tp is not None:
+                        # the template's saddle where it needs less room than the hull's web
+                        r = np.array([float(_side_geom(chains[ci], sd, 0.0)[2]) for ci, sd in sides])
+                        if (tp["d"] / r).max() > (d / r).max():
+                            tp = None
                 solved[key] = (d, ok, tp)
             d, ok, tp = solved[key]
             templ.pop(cid, None)
-            if not ok and tp is not None and _template_has_room(tp, chains):
+            if tp is not None and _template_has_room(tp, chains):
                 d, ok = tp["d"], True
                 templ[cid] = tp
             for (ci, side), di in zip(sides, d):
@@ -937,8 +947,30 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
     V = np.concatenate(verts) if verts else np.zeros((0, 3))
     # side windows: the window quad's loop (outward, like the tube quad it replaces) joined to
     # the side's first square by four quads, corners matched by the least-distance rotation
+    # A small branch first gets an inset quad in the window's plane, about the size of its own
+    # square, so that its ostium is not as wide as the whole quadrant of the wider vessel.
+    extra = []
     for n, g in win.items():
-        W, S = g["window"], chains[g["side"]].ring[0]
+        side = chains[g["side"]]
+        W, S = g["window"], side.ring[0]
+        sb = side.pieces[0].branch
+        Wc = V[W].mean(axis=0)
+        a = np.linalg.norm(V[W] - Wc, axis=1)
+        f = float(np.clip(params.window_inset * K * np.sqrt(2.0) * side.radii[0] / max(a.min(), 1e-300), 0.3, 1.0))
+        if f < 0.9:
+            I = len(V) + sum(len(e) for e in extra) + np.arange(4)
+            extra.append(Wc + f * (V[W] - Wc))
+            for j in range(4):
+                jn = (j + 1) % 4
+                faces.append(np.array([W[j], W[jn], I[jn], I[j]]))
+                fb.append(sb)
+                fn.append(n)
+            W = I
+        g["loop"] = W
+    if extra:
+        V = np.vstack([V] + extra)
+    for n, g in win.items():
+        W, S = g["loop"], chains[g["side"]].ring[0]
         k = int(np.argmin([np.sum((V[np.roll(W, -k)] - V[S]) ** 2) for k in range(4)]))
         Wk = np.roll(W, -k)
         for j in range(4):

@@ -343,3 +343,20 @@ def test_a_kinked_thin_tube_does_not_fold(kink_deg):
     s = mesh_graph(g, levels=2)
     _assert_valid(s, g)
     assert self_intersections(s.final) == 0
+
+
+@pytest.mark.parametrize("angle", [30, 90, 150])
+def test_bifurcation_template_follows_the_union_of_tubes_closer_than_the_hull(angle):
+    from recon.mesh import MeshParams
+    from recon.tiling import TilingParams
+
+    g = examples.y_junction(float(angle), r_parent=2.0, r_child=1.0, length=30.0)
+    err = {}
+    for tmpl in (True, False):
+        s = mesh_graph(g, levels=2, params=MeshParams(tiling=TilingParams(bifurcation_template=tmpl)))
+        _assert_valid(s, g)
+        assert s.report["tiling"]["bifurcation_templates"] == int(tmpl)
+        d = _capsule_sdf(s.final.vertices, g)
+        err[tmpl] = (float(np.sqrt(np.mean(d ** 2))), float(d.max()))
+    assert err[True][0] < err[False][0] and err[True][1] <= err[False][1] + 1e-9, err
+    assert err[True][0] < 0.08 and err[True][1] < 0.6, err
