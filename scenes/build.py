@@ -27,7 +27,7 @@ import numpy as np
 from recon.errors import InputError
 
 from .guidewire import WireParams, wire_preset
-from .mjcf import Inlet, SceneOptions, build_mjcf_spec, write_mjcf
+from .mjcf import PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, write_mjcf
 from .proxies import (ProxyParams, centerline_sections, densify_sections, junction_sections, lumen_deviation,
                       lumen_proxies, refine_sections, ring_points, wall_proxies)
 
@@ -48,6 +48,8 @@ class SceneParams:
     push_steps : int           steps of the short push used for steps/s and the inside check
     push_speed_m_s : float
     render_size : (w, h)
+    mjcf_part_elements : int or None  vessel elements per attached MJCF part (``scenes.mjcf``:
+                               large vessels are written as ``parts/*.xml``; None: one piece)
     """
 
     proxies: ProxyParams = field(default_factory=ProxyParams)
@@ -57,6 +59,7 @@ class SceneParams:
     push_steps: int = 1000
     push_speed_m_s: float = 0.02
     render_size: tuple = (1280, 960)
+    mjcf_part_elements: int | None = PART_ELEMENTS
 
 
 def scene_ends(graph, sections) -> dict:
@@ -207,9 +210,12 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     report["files"].update({"vessel": "vessel.npz", "graph": "graph.json"})
 
     # ---------------------------------------------------------------- MJCF
+    t0 = time.perf_counter()
     spec = build_mjcf_spec(lumen=lumen, walls=walls, surface_vertices=V, mesh_file="vessel_surface.obj",
                            ends=ends, inlet=inlet, wire=wp, options=params.options,
-                           model_name=f"vascsim_{out.name.strip('.') or 'scene'}")
+                           model_name=f"vascsim_{out.name.strip('.') or 'scene'}",
+                           part_elements=params.mjcf_part_elements)
+    secs["mjcf_spec"] = time.perf_counter() - t0
     if "mjcf" in formats or "png" in formats:
         t0 = time.perf_counter()
         xml_path, model = write_mjcf(spec, out, surface_vertices=V, surface_faces=F)
@@ -227,6 +233,10 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
                           "nbody": int(model.nbody), "nv": int(model.nv), "nu": int(model.nu),
                           "timestep_s": float(model.opt.timestep)}
         report["files"]["mjcf"] = "scene.xml"
+        n_parts = len(list((out / "parts").glob("vessel_part*.xml"))) if (out / "parts").is_dir() else 0
+        report["mjcf"]["parts"] = n_parts
+        if n_parts:
+            report["files"]["mjcf_parts"] = "parts"
         # the compiled model as MuJoCo binary: loads in milliseconds where parsing a scene.xml
         # with tens of thousands of geoms takes a while (mujoco #3397)
         mujoco.mj_saveModel(model, str(out / "scene.mjb"), None)

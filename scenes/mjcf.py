@@ -23,25 +23,39 @@ Layout of the model:
 Provenance: every vessel geom's ``info`` names its branch and segment (used in compiler
 errors); since ``info`` is not saved in XML, the same ids are in its ``user`` data:
 ``[kind, branch, segment, ring, piece, level]`` with kind 1 wall, 2 lumen, 3 sheath,
-4 surface (see ``GEOM_USER``), and lumen geoms are named ``lumen_b<branch>_s<segment>``. Wall
-geoms have no name: MuJoCo 4.0.1's MjSpec checks names (and re-signs the model) on every added
-element, which makes tens of thousands of named geoms take minutes (mujoco issue #3397); the
-same cost is paid when a scene.xml with very many geoms is parsed, which is why the rings are
-built on merged straight runs (``ProxyParams.wall_merge_tol_frac``).
+4 surface (see ``GEOM_USER``). Lumen geoms are named ``lumen_b<branch>_s<segment>`` in a scene
+of one piece; wall geoms have no name. MuJoCo 4.0.1 adds elements one at a time at a cost that
+grows with the model (it re-signs the whole spec on every added element and checks names
+against all others: mujoco issue #3397), whether through MjSpec or when parsing XML, so a
+whole-brain vessel (~80 000 geoms) is built in *parts* of ``PART_ELEMENTS`` elements, each its
+own MjSpec attached under ``vessel`` and written as ``parts/vessel_part<k>.xml``, which
+``scene.xml`` attaches (``<asset><model>`` + ``<attach>``): each part costs the square of its own
+size, not of the whole scene's (see :func:`build_mjcf_spec`). The wall rings are also built on
+merged straight runs (``ProxyParams.wall_merge_tol_frac``).
+
+Contacts: the wall and sheath geoms have geom ``priority`` 1 (the wire's is 0), so a wall
+contact takes the walls' ``solref``/``solimp`` as :class:`SceneOptions` sets them; at equal
+priority MuJoCo would average them with the wire geoms' defaults (solref 0.02 s, solimp
+0.9-0.95), a contact about five times softer, in which the light tip of a wire sank past the
+lumen by more than its radius. Their friction is the larger of ``wall_friction`` and the wire's
+(what MuJoCo takes at equal priority).
 
 Options (:class:`SceneOptions`) are tuned for a thin, light, stiff wire in a rigid vessel:
-1 ms steps (real time at 1000 steps/s); implicit-in-velocity integration (``implicitfast``),
-which integrates the wire's joint damping and the servos' velocity gains implicitly so the
-overdamped bending springs and stiff servos stay stable; the Newton solver with a few
-iterations (contacts are few and well conditioned); a pyramidal friction cone; contacts
-softened over 2 time steps (``solref`` time constant 2 ms, critically damped), impedance 0.95-0.99
-over a width of a quarter of the wire radius, so the wire never sinks into a wall by more than a
-fraction of its radius.
+1 ms steps (real time at 1000 steps/s); MuJoCo's ``discrete`` integrator, which solves the
+constraints and the implicit velocity update in one step in the metric ``M + hD + h^2 K``, so
+the wire's stiff, overdamped bending springs and the servos are implicit (stable at 1 ms) and no
+second factorisation of the 160-dof chain's dense mass matrix is needed (``implicitfast`` and
+``euler`` with implicit damping refactor ``M + hD`` after the solve and measure slower, see
+``tools/bench_scene.py --levers``); the PGS solver (a wire touches the wall at a few points, so
+the dual problem is tiny, where Newton factorises a dense 160 x 160 Hessian every iteration);
+a pyramidal friction cone; contacts critically damped with a 2 ms time constant, impedance
+0.99-0.9999 over a width of a quarter of the wire radius.
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -54,14 +68,16 @@ from .guidewire import WireParams, guidewire_spec
 from .proxies import DOME_SOURCE, DOME_TARGET, RING, LumenProxies, WallProxies
 
 __all__ = ["SceneOptions", "Inlet", "build_mjcf_spec", "write_mjcf", "compare_models",
-           "GEOM_USER", "WALL_GROUP", "LUMEN_GROUP", "SURFACE_GROUP"]
+           "GEOM_USER", "WALL_GROUP", "LUMEN_GROUP", "SURFACE_GROUP", "WALL_PRIORITY"]
 
 MM = 1e-3
 SURFACE_GROUP, WALL_GROUP, LUMEN_GROUP = 0, 3, 4
 WALL_CONTYPE, WALL_CONAFFINITY = 2, 1       # collides with the wire (contype 1, conaffinity 2) only
+WALL_PRIORITY = 1                           # above the wire's 0: wall contact parameters apply as set
 GEOM_USER = ("kind", "branch", "segment", "ring", "piece", "level")
 KIND_WALL, KIND_LUMEN, KIND_SHEATH, KIND_SURFACE = 1, 2, 3, 4
 SHEATH = 3
+PART_ELEMENTS = 4000   # vessel proxy elements per attached part (see build_mjcf_spec)
 
 
 @dataclass(frozen=True)
@@ -71,13 +87,15 @@ class SceneOptions:
     Attributes
     ----------
     timestep_s : float
-    integrator : str            ``implicitfast`` | ``implicit`` | ``euler`` | ``discrete``
-    solver : str                ``newton`` | ``cg`` | ``pgs``
+    integrator : str            ``discrete`` (default) | ``implicitfast`` | ``implicit`` | ``euler`` | ``rk4``
+    solver : str                ``pgs`` (default) | ``newton`` | ``cg``
     iterations, ls_iterations : int
     tolerance : float
     cone : str                  ``pyramidal`` | ``elliptic``
     gravity_m_s2 : tuple        in scene (patient) coordinates
-    contact_timeconst_s : float solref time constant of wall contacts (>= 2 timesteps)
+    contact_timeconst_s : float solref time constant of wall contacts (>= 2 timesteps unless
+                                the integrator is ``discrete``, which treats constraint springs
+                                implicitly)
     contact_dampratio : float
     solimp : tuple              (dmin, dmax, width [m], midpoint, power); width None = wire radius / 4
     wall_friction : float
@@ -85,7 +103,7 @@ class SceneOptions:
 
     timestep_s: float = 1e-3
     integrator: str = "discrete"
-    solver: str = "newton"
+    solver: str = "pgs"
     iterations: int = 20
     ls_iterations: int = 10
     tolerance: float = 1e-8
@@ -105,9 +123,12 @@ class SceneOptions:
             raise InputError(f"solver={self.solver!r}: expected newton, cg or pgs")
         if self.cone not in ("pyramidal", "elliptic"):
             raise InputError(f"cone={self.cone!r}: expected pyramidal or elliptic")
-        if self.contact_timeconst_s < 2 * self.timestep_s:
+        if not (self.contact_timeconst_s > 0 and math.isfinite(self.contact_timeconst_s)):
+            raise InputError(f"contact_timeconst_s={self.contact_timeconst_s!r}: expected a positive number of seconds")
+        if self.integrator != "discrete" and self.contact_timeconst_s < 2 * self.timestep_s:
             raise InputError(f"contact_timeconst_s={self.contact_timeconst_s!r}: expected >= 2 timesteps "
-                             f"({2 * self.timestep_s:g} s) so contacts stay stable")
+                             f"({2 * self.timestep_s:g} s) so contacts stay stable (any positive value with "
+                             f"integrator='discrete', which treats constraint springs implicitly)")
 
     def apply(self, spec) -> None:
         """Write the global options into ``spec.option``."""
@@ -210,7 +231,8 @@ def _frame_quat(z_axis) -> list:
 def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices=None, surface_faces=None,
                     mesh_file: str | None = None, ends: dict | None = None, inlet: Inlet | None = None,
                     wire: WireParams | None = None, options: SceneOptions = SceneOptions(),
-                    model_name: str = "vessel", sheath_length_mm: float | None = None):
+                    model_name: str = "vessel", sheath_length_mm: float | None = None,
+                    part_elements: int | None = PART_ELEMENTS):
     """Build the scene's :class:`mujoco.MjSpec` (nothing is written to disk).
 
     Parameters
@@ -228,6 +250,15 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     options : SceneOptions
     sheath_length_mm : float, optional
         Length of the introducer sheath (default: :func:`_sheath_length`).
+    part_elements : int or None
+        A vessel with more proxy elements (wall and lumen geoms plus wall bodies) than this is
+        built in parts of at most this many, each its own MjSpec attached under ``vessel``
+        (frames ``vessel_part<k>``, part bodies ``p<k>/vessel_part``), and :func:`write_mjcf`
+        writes each part as ``parts/vessel_part<k>.xml``, which ``scene.xml`` attaches
+        (``<asset><model>`` + ``<attach>``). MuJoCo adds elements one by one at a cost that grows
+        with the size of the model (mujoco issue #3397), so building and parsing a whole-brain
+        vessel in pieces of a few thousand elements is several times faster. Lumen geoms of a
+        split scene are not named (their user data give kind, branch and segment). None: one piece.
     """
     import mujoco
 
@@ -249,6 +280,12 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     wire_r = 0.5 * (wire.outer_diameter_mm if wire else 0.5) * MM
     solimp = options.wall_solimp(wire_r)
     solref = [options.contact_timeconst_s, options.contact_dampratio]
+    # the walls outrank the wire (geom priority), so a contact takes the walls' solref/solimp
+    # as they are: at equal priority MuJoCo averages them with the wire geoms' defaults (solref
+    # 0.02 s, solimp 0.9-0.95), which made the contacts ~5x softer than these options say; the
+    # friction then is the walls', so they get the larger of the two coefficients (what MuJoCo
+    # takes at equal priority)
+    friction = max(options.wall_friction, wire.friction if wire is not None else 0.0)
 
     m_surface = spec.add_material(name="vessel_surface", rgba=[0.80, 0.22, 0.20, 0.35], specular=0.3,
                                   shininess=0.4)
@@ -279,8 +316,8 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         if name is not None:
             kw["name"] = name
         if collide:
-            kw.update(contype=WALL_CONTYPE, conaffinity=WALL_CONAFFINITY, condim=3,
-                      friction=[options.wall_friction, 0.005, 0.0001], solref=solref, solimp=solimp)
+            kw.update(contype=WALL_CONTYPE, conaffinity=WALL_CONAFFINITY, condim=3, priority=WALL_PRIORITY,
+                      friction=[friction, 0.005, 0.0001], solref=solref, solimp=solimp)
         else:
             kw.update(contype=0, conaffinity=0)
         body = vessel if body is None else body
@@ -319,10 +356,32 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         return body, (o, rot)
 
     kind_tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds"}
-    for idx in _wall_groups(walls):
+    groups = _wall_groups(walls)
+    n_elements = len(walls) + len(lumen) + len(groups)
+    split = part_elements is not None and n_elements > part_elements
+    parts = []        # (part spec, part body, elements so far)
+
+    def holder(n):
+        """The body that receives the next ``n`` elements: ``vessel``, or the current part."""
+        if not split:
+            return vessel
+        if not parts or (parts[-1][2] and parts[-1][2] + n > part_elements):
+            ps = mujoco.MjSpec()
+            ps.modelname = f"vessel_part{len(parts)}"
+            ps.compiler.degree = False
+            ps.compiler.autolimits = True
+            ps.nuser_geom = len(GEOM_USER)
+            for m in (m_wall, m_lumen):
+                ps.add_material(name=m.name, rgba=list(m.rgba))
+            pb = ps.worldbody.add_body(name="vessel_part", info=f"vessel proxies, part {len(parts)}")
+            parts.append([ps, pb, 0])
+        parts[-1][2] += n
+        return parts[-1][1]
+
+    for idx in groups:
         b, s, kd = int(walls.branch[idx[0]]), int(walls.segment[idx[0]]), int(walls.kind[idx[0]])
         tag = kind_tag[kd]
-        body, frame = aligned_body(vessel, walls.p0[idx], walls.p1[idx],
+        body, frame = aligned_body(holder(len(idx) + 1), walls.p0[idx], walls.p1[idx],
                                    f"wall group branch={b} from segment={s} kind={tag}")
         for j in idx:
             s, k, pc, lv = int(walls.segment[j]), int(walls.ring[j]), int(walls.piece[j]), int(walls.level[j])
@@ -333,10 +392,12 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
                     m_wall.name, True, body, frame)
     for j in range(len(lumen)):
         b, s = int(lumen.branch[j]), int(lumen.segment[j])
-        capsule(f"lumen_b{b}_s{s}", lumen.p0[j], lumen.p1[j], 0.5 * float(lumen.r0[j] + lumen.r1[j]),
-                [KIND_LUMEN, b, s, -1, -1, -1],
+        capsule(None if split else f"lumen_b{b}_s{s}", lumen.p0[j], lumen.p1[j],
+                0.5 * float(lumen.r0[j] + lumen.r1[j]), [KIND_LUMEN, b, s, -1, -1, -1],
                 f"lumen branch={b} segment={s} s={lumen.s0[j]:.3f}..{lumen.s1[j]:.3f} mm "
-                f"r={lumen.r0[j]:.3f}..{lumen.r1[j]:.3f} mm", LUMEN_GROUP, m_lumen.name, False)
+                f"r={lumen.r0[j]:.3f}..{lumen.r1[j]:.3f} mm", LUMEN_GROUP, m_lumen.name, False,
+                body=holder(1))
+    frames = [vessel.add_frame(name=f"vessel_part{k}") for k in range(len(parts))]
 
     for node, e in sorted((ends or {}).items()):
         spec.worldbody.add_site(name=f"end_{node}", pos=(np.asarray(e["point"]) * MM).tolist(),
@@ -368,7 +429,59 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
 
     if surface_vertices is not None and len(surface_vertices):
         _add_overview_camera(spec, np.asarray(surface_vertices, float) * MM)
+    if parts:
+        # the XML of the scene without its parts, and of each part, before they are attached
+        # (MuJoCo cannot write a child spec attached by reference)
+        main = spec.copy()
+        part_xml = [ps.to_xml() for ps, _, _ in parts]
+        for k, ((ps, pb, _), fr) in enumerate(zip(parts, frames)):
+            fr.attach_body(pb, f"p{k}/", "")
+        _SPLIT[spec] = _SplitXml(main, part_xml, _fingerprint(spec))
     return spec
+
+
+@dataclass(frozen=True)
+class _SplitXml:
+    main: object         # a copy of the scene's MjSpec without the parts (their frames are empty)
+    parts: list          # XML of each part
+    fingerprint: tuple   # element counts of the spec when it was built
+
+
+_SPLIT = weakref.WeakKeyDictionary()
+PART_DIR = "parts"
+
+
+def _fingerprint(spec) -> tuple:
+    return (len(spec.bodies), len(spec.geoms), len(spec.sites), len(spec.joints), len(spec.actuators),
+            len(spec.frames), len(spec.materials), len(spec.meshes), len(spec.cameras))
+
+
+def _split_xml(spec):
+    """The split XML recorded by :func:`build_mjcf_spec`, or None (one piece, or edited since)."""
+    rec = _SPLIT.get(spec)
+    if rec is None or rec.fingerprint != _fingerprint(spec):
+        return None
+    return rec
+
+
+def _attach_parts(main_xml: str, n_parts: int) -> str:
+    """``main_xml`` with a ``<model>`` asset per part and an ``<attach>`` in each part's frame."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(main_xml)
+    asset = root.find("asset")
+    if asset is None:
+        asset = ET.SubElement(root, "asset")
+    for k in range(n_parts):
+        ET.SubElement(asset, "model", name=f"vessel_part{k}", file=f"{PART_DIR}/vessel_part{k}.xml")
+    frames = {f.get("name"): f for f in root.iter("frame")}
+    for k in range(n_parts):
+        fr = frames.get(f"vessel_part{k}")
+        if fr is None:
+            raise RuntimeError(f"scene XML: frame vessel_part{k} missing (cannot attach part {k})")
+        ET.SubElement(fr, "attach", model=f"vessel_part{k}", body="vessel_part", prefix=f"p{k}/")
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="unicode") + "\n"
 
 
 def _add_overview_camera(spec, V, fovy_deg=45.0, aspect=4 / 3):
@@ -405,7 +518,18 @@ def write_mjcf(spec, out_dir, *, surface_vertices=None, surface_faces=None,
                   np.asarray(surface_faces, np.int64))
     spec.modelfiledir = str(out_dir)
     model = spec.compile()
-    xml = spec.to_xml()
+    split = _split_xml(spec)
+    if split is None:
+        xml = spec.to_xml()
+    else:
+        (out_dir / PART_DIR).mkdir(exist_ok=True)
+        for k, text in enumerate(split.parts):
+            p = out_dir / PART_DIR / f"vessel_part{k}.xml"
+            tmp = p.with_name(f".{p.name}.tmp")
+            tmp.write_text(text, encoding="utf-8")
+            tmp.replace(p)
+        split.main.modelfiledir = str(out_dir)
+        xml = _attach_parts(split.main.to_xml(), len(split.parts))
     path = out_dir / xml_name
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(xml, encoding="utf-8")
@@ -416,11 +540,17 @@ def write_mjcf(spec, out_dir, *, surface_vertices=None, surface_faces=None,
 def write_obj(path, vertices, faces) -> None:
     """Write a triangle (or polygon, list of index lists) mesh as OBJ, 1-based, ``%.9g``."""
     path = Path(path)
-    lines = ["# vascsim vessel surface (metres)"]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(vertices, float)]
-    lines += ["f " + " ".join(str(int(i) + 1) for i in f) for f in faces]
+    V = np.asarray(vertices, float).reshape(-1, 3)
+    parts = ["# vascsim vessel surface (metres)\n", ("v %.9g %.9g %.9g\n" * len(V)) % tuple(V.ravel())]
+    if isinstance(faces, np.ndarray) and faces.ndim == 2:
+        # one printf-style format over the whole array (a 1e6-triangle surface in ~1 s, not ~20 s)
+        F = np.asarray(faces, np.int64) + 1
+        if F.size:
+            parts.append((("f" + " %d" * F.shape[1] + "\n") * len(F)) % tuple(F.ravel().tolist()))
+    else:
+        parts += ["f " + " ".join(str(int(i) + 1) for i in f) + "\n" for f in faces]
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    tmp.write_text("".join(parts), encoding="utf-8")
     tmp.replace(path)
 
 

@@ -102,3 +102,69 @@ def test_pushed_wire_stays_in_the_lumen(make, wire, tmp_path):
     # every axis point past the inlet stayed within one wire radius of the lumen proxy union
     assert p["max_excursion_mm"] <= p["tolerance_mm"]
     assert p["inside"]
+
+
+def test_wall_contacts_take_the_scene_contact_parameters(y_scene):
+    """The walls outrank the wire (geom priority): a wall contact has the solref/solimp the
+    options set, not their average with the wire geoms' MuJoCo defaults (a softer contact)."""
+    import mujoco
+
+    from scenes.mjcf import WALL_PRIORITY, SceneOptions
+
+    g, surface, out, rep = y_scene
+    m = mujoco.MjModel.from_xml_path(str(out / "scene.xml"))
+    d = mujoco.MjData(m)
+    kind = m.geom_user[:, GEOM_USER.index("kind")]
+    wall = np.isin(kind, (KIND_WALL, KIND_SHEATH))
+    assert np.all(m.geom_priority[wall] == WALL_PRIORITY)
+    assert np.all(m.geom_priority[~wall] < WALL_PRIORITY)
+    opt = SceneOptions()
+    r_wire = 0.5 * 0.018 * 25.4e-3
+    d.ctrl[m.actuator("wire/wire_push").id] = 0.03
+    seen = 0
+    for _ in range(1500):
+        mujoco.mj_step(m, d)
+        for c in d.contact[:d.ncon]:
+            assert wall[c.geom[0]] != wall[c.geom[1]]
+            np.testing.assert_allclose(c.solref, [opt.contact_timeconst_s, opt.contact_dampratio])
+            np.testing.assert_allclose(c.solimp, opt.wall_solimp(r_wire), rtol=1e-6)
+            np.testing.assert_allclose(c.friction[0], max(opt.wall_friction, 0.1))
+            seen += 1
+    assert seen > 0
+
+
+def test_a_vessel_in_parts_is_the_same_vessel(y_scene, tmp_path):
+    """A scene built in attached parts (``parts/*.xml``) loads from XML to the model its MjSpec
+    compiles, with the same vessel geoms (kind, provenance, pose, size) as the one-piece scene."""
+    import mujoco
+
+    g, surface, out, rep = y_scene
+    rep2 = build_scene(g, surface, tmp_path, formats=("mjcf",), wire="0.018",
+                       params=SceneParams(push_steps=200, mjcf_part_elements=60))
+    parts = sorted((tmp_path / "parts").glob("vessel_part*.xml"))
+    assert rep2["mjcf"]["parts"] == len(parts) >= 3
+    assert rep2["mjcf"]["roundtrip_differences"] == []
+    assert rep["mjcf"]["parts"] == 0 and not (out / "parts").exists()
+    models = []
+    for path in (out / "scene.xml", tmp_path / "scene.xml"):
+        m = mujoco.MjModel.from_xml_path(str(path))
+        d = mujoco.MjData(m)
+        mujoco.mj_kinematics(m, d)
+        models.append((m, d))
+    (m1, d1), (m2, d2) = models
+    assert m1.ngeom == m2.ngeom and m2.nbody == m1.nbody + len(parts)
+
+    def vessel_rows(m, d):
+        user = m.geom_user
+        sel = np.isin(user[:, 0], (KIND_WALL, KIND_LUMEN))
+        rows = np.column_stack([user[sel], d.geom_xpos[sel] * 1e3, m.geom_size[sel] * 1e3,
+                                m.geom_contype[sel], m.geom_conaffinity[sel], m.geom_priority[sel]])
+        return rows[np.lexsort(rows.T[::-1])]
+
+    # both XMLs keep 6 significant digits (positions ~50 mm: ~1e-4 mm)
+    np.testing.assert_allclose(vessel_rows(m1, d1), vessel_rows(m2, d2), rtol=0, atol=1e-3)
+    # lumen geoms of a split scene are unnamed (user data carry the ids)
+    lum = np.nonzero(m2.geom_user[:, 0] == KIND_LUMEN)[0]
+    assert all(m2.geom(int(i)).name == "" for i in lum)
+    # the wire behaves the same in both
+    assert rep2["push"]["inside"] and rep2["push"]["stable"]
