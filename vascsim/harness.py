@@ -365,6 +365,7 @@ class CollisionMonitor:
         self.steps = 0
         self.queries = 0
         self.timing = {"mujoco_s": 0.0, "query_s": 0.0, "monitor_s": 0.0}  # wall seconds inside step()
+        self.timing_cpu = {"mujoco_s": 0.0, "query_s": 0.0, "monitor_s": 0.0}  # this thread's CPU seconds
         self._wire_geoms = set(self.chain.geoms.tolist())
         self._seg_of_geom = np.full(model.ngeom, -1, np.int64)
         self._seg_of_geom[self.chain.geoms] = np.arange(self.chain.n)
@@ -391,7 +392,8 @@ class CollisionMonitor:
         self._diag_hat = (_dof_damping_total(model) * self.h * _uses_damping(model)
                           + _dof_stiffness(model) * self.h ** 2 * _uses_stiffness(model))
         self._qmine = np.zeros(model.nv)
-        self._active = np.zeros(self.chain.n_points, bool)   # pushed last step (stays a candidate)
+        self._active = np.zeros(self.chain.n_points, np.int32)   # pushed last step (stays a candidate)
+        self._was_active = np.zeros(self.chain.n_points, np.int32)
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
         self._since_cal = 0
 
@@ -439,6 +441,7 @@ class CollisionMonitor:
         # ---- query buffers (host staging; a MonitorBatch passes its own stage)
         self._stage = _stage if _stage is not None else _QueryStage(query, self.n_points, geometry)
         self._lo = 0
+        self._kern = None           # _MonitorKernels, bound on the first step (after MonitorBatch sets _lo)
         self.mode = None
         self.set_mode(mode)
 
@@ -513,6 +516,7 @@ class CollisionMonitor:
         self._since_cal = 0
         self._sat_cal = sat
         self._q_cal = self.data.qpos[self._bend_qadr].copy()
+        self._sqrt_inv_d = np.sqrt(s.qLDiagInv).copy()   # for mj_solveM2 (half solves)
 
     def _saturated(self) -> tuple:
         """Which velocity servos are at their force limit now (clamped: no implicit damping)."""
@@ -556,25 +560,28 @@ class CollisionMonitor:
         import mujoco
 
         out = None
-        tm = self.timing
-        clock = time.perf_counter
+        tm, tc = self.timing, self.timing_cpu
+        clock, cpu = time.perf_counter, time.thread_time
         for _ in range(int(n)):
-            t0 = clock()
+            t0, c0 = clock(), cpu()
             mujoco.mj_step1(self.model, self.data)
-            t1 = clock()
+            t1, c1 = clock(), cpu()
             self._gather()
             self._stage.run(warm=self.queries > 0)
-            t2 = clock()
+            t2, c2 = clock(), cpu()
             self.queries += 1
             pre = self._respond(fresh=True)
-            t3 = clock()
+            t3, c3 = clock(), cpu()
             mujoco.mj_step2(self.model, self.data)
-            t4 = clock()
+            t4, c4 = clock(), cpu()
             out = self._finish(pre)
-            t5 = clock()
+            t5, c5 = clock(), cpu()
             tm["mujoco_s"] += (t1 - t0) + (t4 - t3)
             tm["query_s"] += t2 - t1
             tm["monitor_s"] += (t3 - t2) + (t5 - t4)
+            tc["mujoco_s"] += (c1 - c0) + (c4 - c3)
+            tc["query_s"] += c2 - c1
+            tc["monitor_s"] += (c3 - c2) + (c5 - c4)
         return out
 
     def update(self, *, refresh: bool = True) -> "WallContacts":
@@ -593,85 +600,42 @@ class CollisionMonitor:
 
     # ---- internals, split so that MonitorBatch can query many wires in one launch
     def _gather(self):
-        d = self.data
-        P = self.chain.points_m(d) / MM
-        self._pos_mm = P
-        self._time = float(d.time)
-        self._stage.points[self._lo:self._lo + self.n_points] = P
+        if self._kern is None:
+            self._kern = _MonitorKernels(self)
+        self._kern.points()
+        self._pos_mm = self._kern.pos_mm.copy()
+        self._time = float(self.data.time)
 
     def _respond(self, *, fresh: bool):
         """Read the query answers, classify the points, compute (query mode) and apply the forces.
 
         ``fresh``: called between ``mj_step1`` and ``mj_step2`` (the free forces of this step can be
         evaluated exactly); else after ``mj_step`` (the last step's are used)."""
-        st = self._stage
-        lo, hi = self._lo, self._lo + self.n_points
         P = self._pos_mm
-        dist = st.distance[lo:hi].astype(np.float64)
-        normal = st.normal[lo:hi].astype(np.float64)
-        branch = st.branch[lo:hi].astype(np.int64)
-        segment = st.segment[lo:hi].astype(np.int64)
-        arcl = st.arclength[lo:hi].astype(np.float64)
-        status = st.status[lo:hi].astype(np.int32)
-        region = np.zeros(self.n_points, np.int8)
-        if self.inlet is not None:
-            inl = self.inlet
-            a = P @ inl["tangent"] - inl["offset"]
-            sh = np.nonzero(a < 0.0)[0]
-            if len(sh):
-                radial = P[sh] - inl["point"] - a[sh, None] * inl["tangent"]
-                rho = np.sqrt((radial * radial).sum(axis=1))
-                region[sh] = REGION_SHEATH
-                dist[sh] = rho - inl["radius"]
-                normal[sh] = radial / np.maximum(rho, 1e-12)[:, None]     # 0 on the axis itself
-                branch[sh] = -1
-                segment[sh] = -1
-                arcl[sh] = np.nan
-                status[sh] = -1
-        if len(self._end_r):
-            # open ends within reach of the wire's bounding box (a whole-brain tree has ~80), then
-            # the signed distance past each one's plane, then the lateral test for points past one
-            lo_b, hi_b = P.min(axis=0), P.max(axis=0)
-            gap = np.maximum(0.0, np.maximum(lo_b - self._end_p, self._end_p - hi_b))
-            e = np.nonzero((gap * gap).sum(axis=1) <= (self._end_r + self.chain.radius_mm) ** 2)[0]
-            if len(e):
-                et = self._end_t[e]
-                ax = P @ et.T - self._end_off[e]                       # (p, e')
-                pi, ej = np.nonzero(ax > 0)
-                if len(pi):
-                    ei = e[ej]
-                    rr = P[pi] - self._end_p[ei] - ax[pi, ej][:, None] * self._end_t[ei]
-                    ok = (rr * rr).sum(axis=1) <= (self._end_r[ei] + self.chain.radius_mm) ** 2
-                    beyond = np.zeros(self.n_points, bool)
-                    beyond[pi[ok]] = True
-                    region[beyond & (region == REGION_VESSEL)] = REGION_BEYOND_END
         r = self.chain.radius_mm
-        clearance = -dist - r
-        walled = region != REGION_BEYOND_END
-        finite = np.isfinite(dist) & np.isfinite(normal).all(axis=1)
-        pen = np.where(walled & finite, np.maximum(0.0, -clearance), 0.0)
+        dt = self._time - self._prev_time if self._prev_pos is not None else 0.0
+        speed_ok = self.mode == "query" and 0.0 < dt <= 1.5 * self.h + 1e-12
+        o = self._kern.classify(P, inv_dt=1.0 / dt if speed_ok else 0.0, active=self._active)
+        dist, normal, clearance, pen, walled, finite = (o["dist"], o["normal"], o["clearance"], o["pen"],
+                                                        o["walled"], o["finite"])
+        branch, segment, arcl, status, region = o["branch"], o["segment"], o["arcl"], o["status"], o["region"]
         applied = np.zeros((self.n_points, 3))
         if self.mode == "query":
-            # candidates: vessel and sheath points penetrating now, close, pushed in the last step, or
-            # about to touch within this step (finite-difference speed)
-            if self._prev_pos is not None and 0.0 < self._time - self._prev_time <= 1.5 * self.h + 1e-12:
-                vel = (P - self._prev_pos) / (self._time - self._prev_time)        # mm/s
-                vn = (vel * normal).sum(axis=1)          # NaN where the query had no answer
-            else:
-                vn = np.zeros(self.n_points)
-            pred = -clearance + self.h * np.maximum(vn, 0.0)
-            near = clearance < self.penalty.activation_margin_frac * r
-            cand = np.nonzero(walled & finite & ((pred > 0) | near | self._active))[0]
+            # candidates (in the kernel): vessel and sheath points penetrating now, close, pushed in
+            # the last step, or about to touch within this step (finite-difference speed)
+            cand = np.flatnonzero(o["cand"])
             self._since_cal += 1
             if self._needs_calibration():
                 self.calibrate()
-            self._active[:] = False
+            self._was_active[:] = self._active
+            self._active[:] = 0
             if len(cand):
                 applied[cand] = self._penalty(cand, normal[cand], (dist[cand] + r) * MM, fresh)
                 self._active[cand] = (applied[cand] != 0.0).any(axis=1)
             else:
                 self._qmine = np.zeros(self.model.nv)
             self._apply(applied)
+        self._escaped_now = bool(o["escaped"].any())
         self._prev_pos, self._prev_time = P, self._time
         return dict(dist=dist, normal=normal, branch=branch, segment=segment, arcl=arcl, status=status,
                     region=region, clearance=clearance, pen=pen, applied=applied, finite=finite, walled=walled)
@@ -682,8 +646,8 @@ class CollisionMonitor:
         ``J M_hat^-1 J^T`` over the candidate points), then capped Coulomb friction (two passes, so
         that the normal forces see the friction's normal effect). Returns the point forces ``(k, 3)`` N.
 
-        Only MuJoCo's own kernels do the linear algebra (``mj_solveM`` on the tree factorisation,
-        ``mju_mulMatMatT``, ``mju_cholFactor``): no BLAS threads in the hot loop."""
+        Only MuJoCo's own kernels do the linear algebra (``mj_solveM`` / ``mj_solveM2`` on the tree
+        factorisation, ``mju_mulMatMatT``, ``mju_cholFactor``): no BLAS threads in the hot loop."""
         import mujoco
 
         m, d = self.model, self.data
@@ -708,10 +672,12 @@ class CollisionMonitor:
         # their force of the last step is the estimate
         qfree = qfree + d.qfrc_constraint
         jn = np.einsum("ai,aiv->av", n, J)
-        X = self._solve(np.vstack([jn, qfree[None]]))            # M_hat^-1 [jn^T, qfree]
-        vfree = d.qvel + h * X[-1]
+        # G = jn M_hat^-1 jn^T = Y Y^T with Y = D^-1/2 L^-T jn^T (half solves: half the work of mj_solveM)
+        Y = np.empty_like(jn)
+        mujoco.mj_solveM2(m, self._scratch, Y, jn, self._sqrt_inv_d)
+        vfree = d.qvel + h * self._solve(qfree)
         G = np.empty((a, a))
-        mujoco.mju_mulMatMatT(G, jn, np.ascontiguousarray(X[:-1]))
+        mujoco.mju_mulMatMatT(G, Y, Y)
         G = 0.5 * (G + G.T)
         V = np.einsum("aiv,v->ai", J, vfree)
         vn = np.einsum("ai,ai->a", V, n)
@@ -722,10 +688,11 @@ class CollisionMonitor:
         S = h * G + np.diag(1.0 / w)
         rhs0 = k * p_m / w + vn
         Ft = np.zeros((a, 3))
-        f, act = _nonneg_cholsolve(S, rhs0)
+        # the active set starts from the points pushed last step and those inside the wall now
+        f, act = _nonneg_cholsolve(S, rhs0, active=(self._was_active[idx] != 0) | (p_m > 0))
         if pp.friction > 0 and (f > 0).any():
-            # velocity change of the normal response: h M_hat^-1 jn^T (-f), from the rows solved above
-            dv = -h * (f @ X[:-1])
+            # velocity change of the normal response: h M_hat^-1 jn^T (-f)
+            dv = -h * self._solve(f @ jn)
             Vn = V + np.einsum("aiv,v->ai", J, dv)
             vt = Vn - np.einsum("ai,ai->a", Vn, n)[:, None] * n
             sl = np.sqrt(np.einsum("ai,ai->a", vt, vt))
@@ -821,7 +788,7 @@ class CollisionMonitor:
 
     def _finish(self, pre):
         nf, nc = self._native()
-        escaped = bool((pre["walled"] & pre["finite"] & (pre["dist"] > self.chain.radius_mm)).any())
+        escaped = self._escaped_now
         stable = bool(np.isfinite(self._pos_mm).all())
         self.steps += 1
         return WallContacts(
@@ -848,24 +815,25 @@ def _nonneg_cholsolve(S, b, tol: float = 1e-12, active=None):
     act = np.ones(n, bool) if active is None else np.array(active, bool)
     x = np.zeros(n)
     scale = tol * max(1.0, float(np.abs(b).max()))
+    chol_factor, chol_solve = mujoco.mju_cholFactor, mujoco.mju_cholSolve
     for _ in range(2 * n + 4):
-        sel = np.nonzero(act)[0]
+        sel = np.flatnonzero(act)
         x[:] = 0.0
         if len(sel):
-            L = S[np.ix_(sel, sel)] if len(sel) < n else S.copy()
-            L = np.ascontiguousarray(L)
-            mujoco.mju_cholFactor(L, 1e-300)
-            xs = np.zeros(len(sel))
-            mujoco.mju_cholSolve(xs, L, np.ascontiguousarray(b[sel]))
-            if xs.min() < -scale:
-                act[sel[xs < -scale]] = False
+            L = S.copy() if len(sel) == n else S[sel[:, None], sel]
+            chol_factor(L, 1e-300)
+            xs = np.empty(len(sel))
+            chol_solve(xs, L, b[sel])
+            bad = xs < -scale
+            if bad.any():
+                act[sel[bad]] = False
                 continue
             x[sel] = np.maximum(xs, 0.0)
-        free = np.nonzero(~act)[0]
-        if not len(free):
-            return x, act
-        r = np.einsum("fj,j->f", S[free], x) - b[free]     # must be >= 0 where the force is zero
-        k = int(np.argmin(r))
+            if len(sel) == n:
+                return x, act
+        free = np.flatnonzero(~act)
+        r = S[free] @ x - b[free]           # must be >= 0 where the force is zero
+        k = int(r.argmin())
         if r[k] >= -scale:
             return x, act
         act[free[k]] = True
@@ -965,6 +933,43 @@ def _dof_stiffness(model) -> np.ndarray:
     return K
 
 
+# ----------------------------------------------------------------------------- replayed CPU launches
+class _Replay:
+    """Replays a recorded CPU ``wp.Launch`` with its argument struct packed once.
+
+    ``Launch.launch()`` on the CPU packs every kernel argument into a fresh ctypes struct at each
+    call (about 1 us per argument: 35-40 us for the query's or the classification's launch). The
+    arguments of a recorded launch never change (their arrays are fixed; per-step scalars travel in
+    arrays), so the struct is packed once and the kernel's entry point called with it. Falls back on
+    ``Launch.launch()`` when the Launch does not look as expected (another Warp version, a block
+    launch, a capture in progress)."""
+
+    def __init__(self, cmd):
+        import ctypes
+
+        self.cmd = cmd
+        self._fwd = None
+        try:
+            if cmd.device.is_cpu and int(getattr(cmd, "block_dim", 1)) <= 1 and not cmd.adjoint:
+                params = cmd.params
+                cmd.launch()                     # fills the kernel's struct cache
+                ArgsStruct, fields = cmd.kernel._invoke_cache[(tuple(type(x) for x in params[1:]), False)]
+                args = ArgsStruct()
+                for i, f in enumerate(fields):
+                    setattr(args, f[0], params[1 + i])
+                self._keep = (params, args)
+                self._b, self._a = ctypes.byref(params[0]), ctypes.byref(args)
+                self._fwd = cmd.hooks.forward
+        except Exception:  # noqa: BLE001 (Warp internals changed: replay through Launch.launch)
+            self._fwd = None
+
+    def __call__(self) -> None:
+        if self._fwd is not None:
+            self._fwd(self._b, self._a)
+        else:
+            self.cmd.launch()
+
+
 # ----------------------------------------------------------------------------- query staging
 class _QueryStage:
     """Host arrays for the points and answers of one query launch over ``n`` points (mm), with
@@ -986,6 +991,9 @@ class _QueryStage:
             self.distance, self.normal = b.distance.numpy(), b.normal.numpy()
             self.branch, self.segment = b.branch.numpy(), b.segment.numpy()
             self.arclength, self.status = b.arclength.numpy(), b.status.numpy()
+            # host-side Warp arrays of the points and the answers (the monitor's kernels run on the CPU)
+            self.host_points = self.pts_dev
+            self.host = {k: getattr(b, k) for k in ("distance", "normal", "branch", "segment", "arclength", "status")}
         else:
             self.pts_host = wp.zeros(self.n, dtype=wp.vec3, device="cpu", pinned=True)
             self.pts_dev = wp.zeros(self.n, dtype=wp.vec3, device=dev)
@@ -994,6 +1002,8 @@ class _QueryStage:
                           for k in ("distance", "normal", "branch", "segment", "arclength", "status")}
             for k, a in self._host.items():
                 setattr(self, k, a.numpy())
+            self.host_points = self.pts_host
+            self.host = self._host
 
     def run(self, *, warm: bool) -> None:
         from .query import _wp
@@ -1006,7 +1016,7 @@ class _QueryStage:
         if warm and self.cmd is None and not self._tried:
             self.cmd = self._record()
         if warm and self.cmd is not None:
-            self.cmd.launch()
+            self.cmd()
         else:
             self.query.query_into(self.pts_dev, out=self.buf, geometry=self.geometry, units="mm", warm=warm)
         if self.on_cpu:
@@ -1046,11 +1056,111 @@ class _QueryStage:
             warp.launch = orig
         if len(captured) != 1 or not hasattr(captured[0], "launch"):
             return None
-        captured[0].launch()
+        cmd = _Replay(captured[0]) if q.device.is_cpu else captured[0].launch
+        cmd()
         warp.synchronize_device(q.device)
         got = [getattr(buf, k).numpy() for k in ("distance", "status", "branch")]
         same = all(np.array_equal(a, b, equal_nan=True) for a, b in zip(ref, got))
-        return captured[0] if same else None
+        return cmd if same else None
+
+
+class _MonitorKernels:
+    """A monitor's per-step Warp launches on the CPU, recorded once (``record_cmd=True``) over
+    fixed arrays and replayed each step: the wire points straight from zero-copy views of MuJoCo's
+    ``data.geom_xpos`` / ``data.geom_xmat`` into the query's input, and the classification of the
+    query's answers (sheath, open ends, clearance, penetration, query-mode candidates, escape).
+    Per-step scalars travel in small arrays, so the recorded launches never change."""
+
+    def __init__(self, mon):
+        from . import _harness_kernels as K
+        from .query import _wp
+
+        wp = _wp()
+        cpu = "cpu"
+        d, ch, st = mon.data, mon.chain, mon._stage
+        n = mon.n_points
+        self.n, self.lo = n, int(mon._lo)
+        # zero-copy views of MuJoCo's memory (MjData's buffers never move)
+        self._mj = (d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3))
+        xpos = wp.array(self._mj[0], dtype=wp.vec3d, device=cpu, copy=False)
+        xmat = wp.array(self._mj[1], dtype=wp.mat33d, device=cpu, copy=False)
+        pgeom = wp.array(ch.geoms[ch.point_segment].astype(np.int32), dtype=wp.int32, device=cpu)
+        pu = wp.array(np.ascontiguousarray(ch._u, np.float64), dtype=wp.float64, device=cpu)
+        self._pos = wp.zeros(n, dtype=wp.vec3d, device=cpu)
+        self.pos_mm = self._pos.numpy()
+        self._keep = [xpos, xmat, pgeom, pu]
+        self.cmd_points = _Replay(wp.launch(K.wire_points_kernel, dim=n, inputs=[xpos, xmat, pgeom, pu, self.lo],
+                                            outputs=[st.host_points, self._pos], device=cpu, record_cmd=True))
+        # classification
+        inl = mon.inlet
+        has = 0 if inl is None else 1
+        ip = np.zeros(3) if inl is None else np.asarray(inl["point"], float)
+        it = np.zeros(3) if inl is None else np.asarray(inl["tangent"], float)
+        ir = 0.0 if inl is None else float(inl["radius"])
+        io = 0.0 if inl is None else float(inl["offset"])
+        ne = len(mon._end_r)
+        m = max(ne, 1)
+
+        def arr(a, dt, shape):
+            x = np.zeros(shape)
+            if ne:
+                x[:ne] = a
+            return wp.array(x, dtype=dt, device=cpu)
+
+        self._end_p = mon._end_p.reshape(-1, 3)
+        self._end_r = mon._end_r.reshape(-1)
+        ends = [arr(self._end_p, wp.vec3d, (m, 3)), arr(mon._end_t.reshape(-1, 3), wp.vec3d, (m, 3)),
+                arr(self._end_r, wp.float64, (m,)), arr(mon._end_off.reshape(-1), wp.float64, (m,))]
+        self._end_idx = wp.zeros(m, dtype=wp.int32, device=cpu)
+        self._n_on = wp.zeros(1, dtype=wp.int32, device=cpu)
+        self.end_idx, self.n_on = self._end_idx.numpy(), self._n_on.numpy()
+        self._inv_dt = wp.zeros(1, dtype=wp.float64, device=cpu)
+        self.inv_dt = self._inv_dt.numpy()
+        self._prev = wp.zeros(n, dtype=wp.vec3d, device=cpu)
+        self.prev = self._prev.numpy()
+        self._active = wp.array(mon._active, dtype=wp.int32, device=cpu, copy=False)   # the monitor's own
+        r = float(ch.radius_mm)
+        self.radius = r
+        near = float(mon.penalty.activation_margin_frac) * r
+        out = {"dist": (wp.float64, ()), "normal": (wp.vec3d, ()), "branch": (wp.int64, ()),
+               "segment": (wp.int64, ()), "arcl": (wp.float64, ()), "status": (wp.int32, ()),
+               "region": (wp.int8, ()), "clearance": (wp.float64, ()), "pen": (wp.float64, ()),
+               "flags": (wp.int32, ())}
+        self._out = {k: wp.zeros(n, dtype=t, device=cpu) for k, (t, _) in out.items()}
+        self.out = {k: a.numpy() for k, a in self._out.items()}
+        h = st.host
+        self._keep += ends + [h]
+        self.cmd_classify = _Replay(wp.launch(
+            K.classify_kernel, dim=n, device=cpu, record_cmd=True,
+            inputs=[self._pos, h["distance"], h["normal"], h["branch"], h["segment"], h["arclength"], h["status"],
+                    self.lo, has, wp.vec3d(*ip), wp.vec3d(*it), wp.float64(ir), wp.float64(io), *ends,
+                    self._end_idx, self._n_on, wp.float64(r), self._prev, self._inv_dt, wp.float64(mon.h),
+                    wp.float64(near), self._active],
+            outputs=[self._out[k] for k in out]))
+
+    def points(self) -> None:
+        """The wire points of the current poses into the query's input and :attr:`pos_mm`."""
+        self.cmd_points()
+
+    def classify(self, P, *, inv_dt: float, active) -> dict:
+        """Classify this step's points (after the query ran); returns copies (the arrays own
+        their memory) and the flags as bool arrays. ``P``: this step's :attr:`pos_mm` copy."""
+        ne = len(self._end_r)
+        if ne:
+            # open ends within reach of the wire's bounding box (a whole-brain tree has ~80)
+            lo_b, hi_b = P.min(axis=0), P.max(axis=0)
+            gap = np.maximum(0.0, np.maximum(lo_b - self._end_p, self._end_p - hi_b))
+            e = np.flatnonzero((gap * gap).sum(axis=1) <= (self._end_r + self.radius) ** 2)
+            self.end_idx[:len(e)] = e
+            self.n_on[0] = len(e)
+        self.inv_dt[0] = inv_dt
+        self.cmd_classify()
+        o = {k: a.copy() for k, a in self.out.items() if k != "flags"}
+        f = self.out["flags"]
+        o["walled"], o["finite"] = (f & 1) != 0, (f & 2) != 0
+        o["cand"], o["escaped"] = (f & 4) != 0, (f & 8) != 0
+        self.prev[:] = P
+        return o
 
 
 class MonitorBatch:

@@ -87,56 +87,75 @@ class VesselPath:
 
     def at(self, s: float) -> np.ndarray:
         """The point at arc length ``s`` (clamped to the path)."""
-        s = float(np.clip(s, 0.0, self.s[-1]))
-        i = int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2))
-        ds = self.s[i + 1] - self.s[i]
-        t = 0.0 if ds <= 0 else (s - self.s[i]) / ds
-        return (1 - t) * self.points[i] + t * self.points[i + 1]
+        S = self.s
+        s = min(max(float(s), 0.0), float(S[-1]))
+        i = min(max(int(S.searchsorted(s, side="right")) - 1, 0), len(S) - 2)
+        s0, s1 = float(S[i]), float(S[i + 1])
+        ds = s1 - s0
+        t = 0.0 if ds <= 0 else (s - s0) / ds
+        P = self.points
+        return (1 - t) * P[i] + t * P[i + 1]
 
     def radius_at(self, s: float) -> float:
         return float(np.interp(s, self.s, self.radius))
 
     def project(self, p, *, lo: float = -np.inf, hi: float = np.inf) -> tuple[float, float]:
         """``(s, distance)`` of the nearest path point to ``p`` with ``lo <= s <= hi``."""
-        i0 = max(0, int(np.searchsorted(self.s, lo, side="right")) - 1)
-        i1 = min(len(self.s) - 1, int(np.searchsorted(self.s, hi, side="left")) + 1)
+        S = self.s
+        i0 = max(0, int(S.searchsorted(lo, side="right")) - 1)
+        i1 = min(len(S) - 1, int(S.searchsorted(hi, side="left")) + 1)
         if i1 <= i0:
-            i0, i1 = max(0, i1 - 1), min(len(self.s) - 1, i0 + 1)
+            i0, i1 = max(0, i1 - 1), min(len(S) - 1, i0 + 1)
         a, b = self.points[i0:i1], self.points[i0 + 1:i1 + 1]
         ab = b - a
         l2 = np.einsum("ij,ij->i", ab, ab)
-        t = np.clip(np.einsum("ij,ij->i", np.asarray(p, float) - a, ab) / np.where(l2 > 0, l2, 1.0), 0.0, 1.0)
-        c = a + t[:, None] * ab
-        dist = np.linalg.norm(c - p, axis=1)
-        k = int(np.argmin(dist))
-        s = float(self.s[i0 + k] + t[k] * np.sqrt(l2[k]))
-        return float(np.clip(s, lo, hi)), float(dist[k])
+        t = np.einsum("ij,ij->i", np.asarray(p, float) - a, ab) / np.where(l2 > 0, l2, 1.0)
+        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
+        c = a + t[:, None] * ab - p
+        d2 = np.einsum("ij,ij->i", c, c)
+        k = int(d2.argmin())
+        s = float(S[i0 + k] + t[k] * math.sqrt(float(l2[k])))
+        return min(max(s, lo), hi), math.sqrt(float(d2[k]))
 
 
 def _adjacency(graph):
+    """node -> [(neighbour, branch)], sorted by (branch, neighbour) (the order Dijkstra relaxes in)."""
     adj = {n: [] for n in graph.nodes}
     for b in graph.branches.values():
         adj[b.source].append((b.target, b.id))
         adj[b.target].append((b.source, b.id))
-    return adj
+    return {n: sorted(e, key=lambda x: (x[1], x[0])) for n, e in adj.items()}
 
 
-def _dijkstra(graph, lengths, start):
-    adj = _adjacency(graph)
-    dist = {start: 0.0}
+def _dijkstra(graph, lengths, start, *, adj=None, sources=None):
+    """Shortest distances by branch length from ``start`` (or from several ``sources``: node ->
+    initial cost), and the predecessors ``node -> (node before, branch)``."""
+    adj = adj if adj is not None else _adjacency(graph)
+    dist = dict(sources) if sources is not None else {start: 0.0}
     prev = {}
-    heap = [(0.0, start)]
+    heap = sorted((d, n) for n, d in dist.items())
     while heap:
         d, u = heapq.heappop(heap)
         if d > dist.get(u, np.inf):
             continue
-        for v, b in sorted(adj[u], key=lambda e: (e[1], e[0])):
+        for v, b in adj[u]:
             nd = d + lengths[b]
             if nd < dist.get(v, np.inf) - 1e-12:
                 dist[v] = nd
                 prev[v] = (u, b)
                 heapq.heappush(heap, (nd, v))
     return dist, prev
+
+
+def _route_cache(graph, cache):
+    """The per-graph part of a planning cache (a dict the caller keeps between :func:`plan_path`
+    calls on the same graph): adjacency, Dijkstra trees from a start, distances to a target."""
+    if cache is None:
+        return {"adj": _adjacency(graph)}
+    if cache.get("graph") is not graph:
+        cache.clear()
+        cache.update(graph=graph, adj=_adjacency(graph))
+    return cache
 
 
 def resolve_target(graph, target, *, inlet_node: int):
@@ -178,10 +197,12 @@ def resolve_target(graph, target, *, inlet_node: int):
 
 
 def plan_path(graph, lumen: dict, *, inlet_node: int, target, via_branch: int | None = None,
-              polylines: dict | None = None) -> VesselPath:
+              polylines: dict | None = None, cache: dict | None = None) -> VesselPath:
     """Shortest route (by branch length) from ``inlet_node`` to ``target`` (see :func:`resolve_target`),
     through ``via_branch`` when given (the shortest route that runs along that branch).
-    ``polylines``: :func:`branch_polylines` of ``lumen`` if already at hand."""
+    ``polylines``: :func:`branch_polylines` of ``lumen`` if already at hand. ``cache``: a dict kept
+    by the caller between calls on the same graph (re-planning through many branches of a large
+    tree then costs one shortest-path search each, not one per joint of the route)."""
     polys = polylines if polylines is not None else branch_polylines(lumen)
     missing = [b for b in graph.branches if b not in polys]
     if missing:
@@ -191,19 +212,28 @@ def plan_path(graph, lumen: dict, *, inlet_node: int, target, via_branch: int | 
     lengths = {b: float(polys[b][2][-1]) for b in graph.branches}
     kind, value, label = resolve_target(graph, target, inlet_node=inlet_node)
     goal_cost = _goal_costs(graph, polys, lengths, kind, value, label)   # node -> (cost to target, tail)
+    rc = _route_cache(graph, cache)
+    adj = rc["adj"]
+    gkey = ("goal", kind, tuple(np.asarray(value, float).ravel().tolist()) if kind == "point" else value)
+    if gkey not in rc:   # distance from every node to the target (undirected graph: search from the target)
+        rc[gkey] = _dijkstra(graph, lengths, None, adj=adj, sources={n: c for n, (c, _) in goal_cost.items()})[0]
+    to_goal = rc[gkey]
     if via_branch is None:
-        seq, bseq, tail = _best_route(graph, lengths, inlet_node, goal_cost, label)
+        seq, bseq, tail = _best_route(graph, lengths, inlet_node, goal_cost, label, adj=adj)
     else:
         if via_branch not in graph.branches:
             raise InputError(f"via_branch={via_branch!r}: not a branch of the graph")
         br = graph.branches[via_branch]
-        d0, p0 = _dijkstra(graph, lengths, inlet_node)
+        fkey = ("from", inlet_node)
+        if fkey not in rc:
+            rc[fkey] = _dijkstra(graph, lengths, inlet_node, adj=adj)
+        d0, p0 = rc[fkey]
         best = None
         for u, v in ((br.source, br.target), (br.target, br.source)):
             if u not in d0:
                 continue
             try:
-                s2, b2, t2 = _best_route(graph, lengths, v, goal_cost, label, banned=via_branch)
+                s2, b2, t2 = _best_route(graph, lengths, v, goal_cost, label, banned=via_branch, adj=adj)
             except InputError:
                 continue
             cost = d0[u] + lengths[via_branch] + sum(lengths[x] for x in b2) + goal_cost[s2[-1]][0]
@@ -213,7 +243,7 @@ def plan_path(graph, lumen: dict, *, inlet_node: int, target, via_branch: int | 
             raise InputError(f"target {label}: no route through branch {via_branch}")
         _, (s1, b1), u, v, s2, b2, t2 = best
         seq, bseq, tail = s1 + s2, b1 + [via_branch] + b2, t2
-    return _assemble(graph, polys, lengths, seq, bseq, tail, label, goal_cost)
+    return _assemble(graph, polys, lengths, seq, bseq, tail, label, to_goal)
 
 
 def _goal_costs(graph, polys, lengths, kind, value, label):
@@ -252,11 +282,12 @@ def _unwind(prev, start, goal):
     return seq[::-1], bseq[::-1]
 
 
-def _best_route(graph, lengths, start, goal_cost, label, banned=None):
-    lens = dict(lengths)
+def _best_route(graph, lengths, start, goal_cost, label, banned=None, adj=None):
+    lens = lengths
     if banned is not None:
+        lens = dict(lengths)
         lens[banned] = np.inf
-    dist, prev = _dijkstra(graph, lens, start)
+    dist, prev = _dijkstra(graph, lens, start, adj=adj)
     cands = [(dist[n] + c, n) for n, (c, _) in goal_cost.items() if n in dist and np.isfinite(dist[n])]
     if not cands:
         raise InputError(f"target {label}: not connected to node {start}")
@@ -276,7 +307,7 @@ def _leave_dir(polys, graph, b, node, dist_mm):
     return d / n if n > 0 else d
 
 
-def _assemble(graph, polys, lengths, seq, bseq, tail, label, goal_cost):
+def _assemble(graph, polys, lengths, seq, bseq, tail, label, to_goal):
     pts_l, rad_l, br_l = [], [], []
     deg = graph.degrees()
 
@@ -333,7 +364,7 @@ def _assemble(graph, polys, lengths, seq, bseq, tail, label, goal_cost):
             ang = math.acos(float(np.clip(t_in @ _leave_dir(polys, graph, alt, node, look), -1, 1)))
             if ang > ang_out + math.radians(30):
                 continue
-            if _leads_there(graph, lengths, node, alt, goal_cost, total - acc):
+            if _leads_there(graph, lengths, node, alt, to_goal, total - acc):
                 continue
             steer = True
         joints.append((acc, int(node), steer))
@@ -342,14 +373,13 @@ def _assemble(graph, polys, lengths, seq, bseq, tail, label, goal_cost):
                       nodes=[int(n) for n in seq], joints=joints, target=P[-1].copy(), target_label=label)
 
 
-def _leads_there(graph, lengths, node, alt, goal_cost, remaining, slack=1.25):
+def _leads_there(graph, lengths, node, alt, to_goal, remaining, slack=1.25):
     """Whether leaving ``node`` along ``alt`` still reaches the target within ``slack`` times the
-    remaining route length (a loop's other arm): no need to avoid it."""
+    remaining route length (a loop's other arm): no need to avoid it. ``to_goal``: node -> the
+    shortest distance from it to the target."""
     br = graph.branches[alt]
     other = br.target if br.source == node else br.source
-    lens = dict(lengths)
-    dist, _ = _dijkstra(graph, lens, other)
-    best = min((dist[n] + c for n, (c, _) in goal_cost.items() if n in dist), default=np.inf)
+    best = to_goal.get(other, np.inf)
     return lengths[alt] + best <= slack * max(remaining, 1e-9)
 
 
@@ -368,11 +398,12 @@ def reachable_ends(graph, lumen: dict, *, inlet_node: int, wire_radius_mm: float
     ``[(node, route length mm), ...]`` sorted by decreasing length."""
     out = []
     polys = branch_polylines(lumen)
+    cache = {}
     for n in graph.ends():
         if n == inlet_node:
             continue
         try:
-            p = plan_path(graph, lumen, inlet_node=inlet_node, target=int(n), polylines=polys)
+            p = plan_path(graph, lumen, inlet_node=inlet_node, target=int(n), polylines=polys, cache=cache)
         except InputError:
             continue
         if p.radius.min() >= clearance_factor * wire_radius_mm and p.length_mm <= wire_length_mm:
@@ -728,15 +759,24 @@ class Driver:
         R = data.xmat[ch.bodies[k0 - 1]].reshape(3, 3)
         b = -self._bend_sign * R[:, 1]
         b = b - (b @ ax) * ax
-        nb = np.linalg.norm(b)
+        nb = math.sqrt(float(b @ b))
         return T, (b / nb if nb > 1e-9 else b)
+
+    def _ctrl_max(self, m):
+        """The push and spin control limits (read at the first control: the drive never changes them)."""
+        if getattr(self, "_ctrl_lim", None) is None:
+            ch = self.chain
+            push_max = (float(np.abs(m.actuator_ctrlrange[ch.push_actuator]).max())
+                        if m.actuator_ctrllimited[ch.push_actuator] else np.inf)
+            spin_max = (float(np.abs(m.actuator_ctrlrange[ch.spin_actuator]).max())
+                        if ch.spin_actuator >= 0 and m.actuator_ctrllimited[ch.spin_actuator] else 2 * math.pi)
+            self._ctrl_lim = (push_max, spin_max)
+        return self._ctrl_lim
 
     def control(self) -> None:
         st, p, d, ch = self.state, self.p, self.mon.data, self.chain
         m = self.mon.model
-        push_max = float(np.abs(m.actuator_ctrlrange[ch.push_actuator]).max()) if m.actuator_ctrllimited[ch.push_actuator] else np.inf
-        spin_max = (float(np.abs(m.actuator_ctrlrange[ch.spin_actuator]).max())
-                    if ch.spin_actuator >= 0 and m.actuator_ctrllimited[ch.spin_actuator] else 2 * math.pi)
+        push_max, spin_max = self._ctrl_max(m)
         push, spin, err = 0.0, 0.0, 0.0
         if st.phase == "settle":
             x = min(1.0, (self.steps + 1) / max(1, p.settle_steps))
@@ -757,13 +797,17 @@ class Driver:
             # the turn the route takes there, across the vessel's direction before it
             here = self.path.at(s_ref)
             ax = here - self.path.at(s_ref - max(1.0, r_loc))
-            ax = ax / max(np.linalg.norm(ax), 1e-12)
+            ax = ax / max(math.sqrt(float(ax @ ax)), 1e-12)
             T, b_perp = self._tip_geometry(d, ax)
             u = self.path.at(s_ref + look) - here
             u_perp = u - (u @ ax) * ax
-            nb, nu = float(np.linalg.norm(b_perp)), float(np.linalg.norm(u_perp))
-            if nb > 1e-6 and nu > p.steer_min_frac * np.linalg.norm(u):
-                err = math.atan2(float(ax @ np.cross(b_perp, u_perp)), float(b_perp @ u_perp))
+            nb, nu = math.sqrt(float(b_perp @ b_perp)), math.sqrt(float(u_perp @ u_perp))
+            if nb > 1e-6 and nu > p.steer_min_frac * math.sqrt(float(u @ u)):
+                bx, by, bz = (float(x) for x in b_perp)
+                ux, uy, uz = (float(x) for x in u_perp)
+                cr = (by * uz - bz * uy, bz * ux - bx * uz, bx * uy - by * ux)
+                err = math.atan2(float(ax[0]) * cr[0] + float(ax[1]) * cr[1] + float(ax[2]) * cr[2],
+                                 bx * ux + by * uy + bz * uz)
                 spin = p.spin_gain_per_s * err
             speed = min(p.push_speed_m_s, push_max)
             holding = False
@@ -784,11 +828,13 @@ class Driver:
             else:  # retract, turning the tip away from the heading that failed
                 push = -speed
                 spin = st.spin_bias
-        d.ctrl[ch.push_actuator] = float(np.clip(push, -push_max, push_max))
+        push = min(max(float(push), -push_max), push_max)
+        spin = min(max(float(spin), -spin_max), spin_max)
+        d.ctrl[ch.push_actuator] = push
         if ch.spin_actuator >= 0:
-            d.ctrl[ch.spin_actuator] = float(np.clip(spin, -spin_max, spin_max))
-        self.series["ctrl_push"].append(d.ctrl[ch.push_actuator])
-        self.series["ctrl_spin"].append(d.ctrl[ch.spin_actuator] if ch.spin_actuator >= 0 else 0.0)
+            d.ctrl[ch.spin_actuator] = spin
+        self.series["ctrl_push"].append(push)
+        self.series["ctrl_spin"].append(spin if ch.spin_actuator >= 0 else 0.0)
         self.series["heading_error_rad"].append(err)
         self.series["phase"].append({"settle": 0, "advance": 1, "retract": 2}[st.phase])
 

@@ -292,14 +292,16 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
                              f"by a wire of radius {wire_r:.3g} mm and length {wire_len:.4g} mm")
         target = reach[0][0]
     polys = branch_polylines(scene.lumen)
-    path = plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=target, polylines=polys)
+    plan_cache = {}
+    path = plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=target, polylines=polys,
+                     cache=plan_cache)
     replans = {}
 
     def replan(branch):
         if branch not in replans:
             try:
                 replans[branch] = plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=target,
-                                            via_branch=branch, polylines=polys)
+                                            via_branch=branch, polylines=polys, cache=plan_cache)
             except InputError:
                 replans[branch] = None
         return replans[branch]
@@ -373,6 +375,9 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
         "steps_per_second": round(n / max(wall, 1e-9), 1),
         "time_per_step_us": {k.removesuffix("_s"): round(v / max(n, 1) * 1e6, 1) for k, v in mon.timing.items()}
         | {"drive_and_log": round((wall - sum(mon.timing.values())) / max(n, 1) * 1e6, 1)},
+        "cpu_time_per_step_us": {k.removesuffix("_s"): round(v / max(n, 1) * 1e6, 1) for k, v in mon.timing_cpu.items()}
+        | {"drive_and_log": round((cpu - sum(mon.timing_cpu.values())) / max(n, 1) * 1e6, 1)},
+        "cpu_steps_per_second": round(n / max(cpu, 1e-9), 1),
         "real_time_factor": round(n * float(model.opt.timestep) / max(wall, 1e-9), 4),
         "queries": int(mon.queries),
         "points_per_query": int(mon.n_points),
@@ -533,6 +538,41 @@ def write_frames_png(result: RunResult, path, *, n_frames: int = 5, size=(480, 3
     return how
 
 
+def frame_points(result, pick=None) -> np.ndarray:
+    """What the frames show, ``(k, 3)`` float64 mm: the planned route's centreline and the inserted part
+    of the wire (points past the inlet plane, less one inlet radius) in the frames ``pick`` (all when
+    None). The wire's part still in the sheath, often most of its length, is left out."""
+    path = result.path
+    P = np.asarray(path.points, float)
+    r0 = float(path.radius[0]) if len(path.radius) else 0.0
+    t0 = path.at(min(max(2.0 * r0, 1.0), path.length_mm)) - P[0]
+    t0 = t0 / max(float(np.linalg.norm(t0)), 1e-12)
+    fp = np.asarray(result.arrays["frame_points_mm"], float)
+    if pick is not None:
+        fp = fp[np.asarray(pick, int)]
+    X = fp.reshape(-1, 3)
+    X = X[np.isfinite(X).all(axis=1)]
+    inserted = X[(X - P[0]) @ t0 >= -r0]
+    return np.vstack([P, inserted])
+
+
+def _frame_view(X, pad_mm):
+    """Centre, half extent (mm) and viewing direction (unit, along the points' thinnest principal
+    axis, pointing down when it can) of the box around ``X``."""
+    lo, hi = X.min(axis=0) - pad_mm, X.max(axis=0) + pad_mm
+    c = 0.5 * (lo + hi)
+    half = 0.5 * float(np.linalg.norm(hi - lo))
+    sub = X[:: max(1, len(X) // 5000)] - X.mean(axis=0)
+    if len(sub) >= 3:
+        _, _, vt = np.linalg.svd(sub, full_matrices=False)
+        fwd = vt[-1]
+    else:
+        fwd = np.array([0.0, 0.0, -1.0])
+    if fwd[2] > 0:
+        fwd = -fwd
+    return c, max(half, 1.0), fwd / max(float(np.linalg.norm(fwd)), 1e-12), vt if len(sub) >= 3 else np.eye(3)
+
+
 def _render_mujoco(result, pick, size):
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
@@ -545,7 +585,17 @@ def _render_mujoco(result, pick, size):
     opt.geomgroup[:] = 0
     opt.geomgroup[0] = 1
     opt.geomgroup[1] = 1
-    cam = "overview" if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "overview") >= 0 else -1
+    # a free camera on the route and the wire's inserted part (the same for every tile)
+    X = frame_points(result, pick)
+    pad = 2.0 * float(np.max(result.path.radius)) if len(result.path.radius) else 2.0
+    c, half, fwd, _ = _frame_view(X, pad)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = c * MM
+    fovy = math.radians(float(model.vis.global_.fovy))
+    cam.distance = 1.1 * half * MM / math.sin(0.5 * fovy)
+    cam.azimuth = math.degrees(math.atan2(fwd[1], fwd[0]))
+    cam.elevation = math.degrees(math.asin(float(np.clip(fwd[2], -1.0, 1.0))))
     tiles = []
     with mujoco.Renderer(model, height=hgt, width=w) as r:
         for i in pick:
@@ -575,10 +625,18 @@ def _render_matplotlib(result, pick, size):
 
     V = np.asarray(result.scene.surface.get("surface_vertices", np.zeros((0, 3))), float)
     fp = np.asarray(result.arrays["frame_points_mm"], float)
-    X = np.concatenate([V, fp.reshape(-1, 3)]) if len(V) else fp.reshape(-1, 3)
-    c = X.mean(axis=0)
-    _, _, vt = np.linalg.svd(X[:: max(1, len(X) // 5000)] - c, full_matrices=False)
+    # frame the route and the wire's inserted part (not the length of wire still in the sheath)
+    X = frame_points(result, pick)
+    pad = 2.0 * float(np.max(result.path.radius)) if len(result.path.radius) else 2.0
+    c, half, _, vt = _frame_view(X, pad)
     e1, e2 = vt[0], vt[1]
+    lo, hi = X.min(axis=0) - pad, X.max(axis=0) + pad
+    if len(V):
+        V = V[np.all((V >= lo) & (V <= hi), axis=1)]
+    aspect = size[0] / max(size[1], 1)
+    hx = float(np.abs((X - c) @ e1).max()) + pad
+    hy = float(np.abs((X - c) @ e2).max()) + pad
+    hx, hy = max(hx, hy * aspect), max(hy, hx / aspect)
     dpi = 100
     fig, axes = plt.subplots(1, len(pick), figsize=(size[0] * len(pick) / dpi, size[1] / dpi), dpi=dpi)
     axes = np.atleast_1d(axes)
@@ -589,6 +647,8 @@ def _render_matplotlib(result, pick, size):
         w = fp[i] - c
         ax.plot(w @ e1, w @ e2, "-", color="#202020", lw=1.5)
         ax.plot([(w @ e1)[-1]], [(w @ e2)[-1]], "o", color="#e08020", ms=3)
+        ax.set_xlim(-hx, hx)
+        ax.set_ylim(-hy, hy)
         ax.set_aspect("equal")
         ax.set_axis_off()
         ax.set_title(f"t = {float(result.arrays['frame_time_s'][i]):.3f} s", fontsize=8)
