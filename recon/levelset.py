@@ -22,6 +22,14 @@ surface voxels changed side.
 When not given, ``m`` and ``sigma`` come from the volume (see
 :func:`estimate_vessel_statistics`), so that CTA and MRA both work untuned.
 
+Thin vessels: a tube whose radius is near or below one voxel is not resolved by the
+contour (after the scan's blur its intensity peaks below the vessels' ``m``, so eq. (1)
+shrinks it, and a one-voxel-wide ``phi`` cannot carry a front: advection and curvature
+difference it away). With ``thin_vessel_sd`` set (the default), the voxels that lie on
+a bright tubular ridge of the image (Hessian: two strongly negative curvatures, a weak
+third) and exceed the background intensity by ``thin_vessel_sd`` noise SDs are added
+to the final segmentation as one-voxel-wide tubes (see :func:`thin_vessel_ridges`).
+
 The update runs as Warp kernels (CPU threads or CUDA) over the 8^3 blocks that the
 band touches; :func:`levelset_step_numpy` is the dense NumPy reference of one step.
 """
@@ -36,8 +44,9 @@ import numpy as np
 
 from .errors import InputError, VolumeError
 
-__all__ = ["LevelSetParams", "LevelSetResult", "estimate_vessel_statistics", "segment_levelset",
-           "zero_level_surface", "levelset_step_numpy", "edge_map"]
+
+__all__ = ["LevelSetParams", "LevelSetResult", "estimate_vessel_statistics", "estimate_background",
+           "thin_vessel_ridges", "segment_levelset", "zero_level_surface", "levelset_step_numpy", "edge_map"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +86,13 @@ class LevelSetParams:
         A block whose front (the signed distance next to the zero level, compared between
         re-initialisations) moved less than this (voxels), and whose neighbours' fronts did
         too, is left out of the next steps until a neighbour moves: the front there has stopped.
+    thin_vessel_sd : float or None
+        Thin-vessel completion: voxels on a bright tubular ridge whose intensity exceeds the
+        background's median by this many of its (robust) noise SDs join the segmentation
+        (see :func:`thin_vessel_ridges`); None or 0 turns it off (the contour alone).
+    thin_vessel_min_voxels : int
+        Ridge components (26-connected) of fewer voxels are dropped (noise passes the
+        ridge test at isolated voxels; a vessel is a chain).
     device : str
         ``"auto"``, ``"cpu"`` or ``"cuda[:N]"`` (Warp device).
     """
@@ -96,6 +112,8 @@ class LevelSetParams:
     stop_window: int = 20
     stop_fraction: float = 1e-3
     freeze_voxels: float = 0.05
+    thin_vessel_sd: float | None = 6.0
+    thin_vessel_min_voxels: int = 5
     device: str = "auto"
 
     def __post_init__(self):
@@ -111,6 +129,10 @@ class LevelSetParams:
             raise InputError(f"levelset.cfl={self.cfl}: expected 0 < cfl <= 0.5")
         if int(self.reinit_every) < 1:
             raise InputError(f"levelset.reinit_every={self.reinit_every}: expected >= 1")
+        if self.thin_vessel_sd is not None and not self.thin_vessel_sd >= 0:
+            raise InputError(f"levelset.thin_vessel_sd={self.thin_vessel_sd}: expected >= 0 (noise SDs) or None")
+        if int(self.thin_vessel_min_voxels) < 1:
+            raise InputError(f"levelset.thin_vessel_min_voxels={self.thin_vessel_min_voxels}: expected >= 1")
         for name in ("balloon_weight", "advection_weight", "curvature_weight_mm", "edge_sd_mm"):
             if getattr(self, name) < 0:
                 raise InputError(f"levelset.{name}={getattr(self, name)}: expected >= 0")
@@ -156,6 +178,38 @@ def _otsu(values: np.ndarray) -> float:
     return float(threshold_otsu(values, nbins=512))
 
 
+def _intensity_sample(image: np.ndarray, sample: int) -> np.ndarray:
+    a = np.asarray(image).reshape(-1)
+    if a.size > sample:
+        a = a[:: a.size // sample + 1]
+    return a.astype(np.float64)
+
+
+def _otsu_chain(a: np.ndarray, max_fraction: float):
+    """Otsu's threshold, again above it while the bright part is over ``max_fraction`` of ``a``.
+
+    Returns ``(t_below, t, bright)``: the last threshold, the one before it (``a.min()``
+    when there was one split) and the intensities above the last.
+    """
+    lo, hi = float(a.min()), float(a.max())
+    if hi <= lo:
+        raise VolumeError(f"the volume is constant (every voxel = {lo:g}); nothing to segment")
+    sel = a
+    t_below, t = lo, lo
+    for _ in range(6):
+        if sel.size < 64 or sel.max() <= sel.min():
+            break
+        t_new = _otsu(sel)
+        above = sel[sel > t_new]
+        if above.size == 0:
+            break
+        t_below, t = t, t_new
+        sel = above
+        if sel.size <= max_fraction * a.size:
+            break
+    return t_below, t, sel
+
+
 def estimate_vessel_statistics(image: np.ndarray, *, tau: float = 0.2, max_fraction: float = 0.15,
                                upper_percentile: float = 99.5, sample: int = 4_000_000
                                ) -> tuple[float, float, float]:
@@ -177,32 +231,137 @@ def estimate_vessel_statistics(image: np.ndarray, *, tau: float = 0.2, max_fract
     m, sigma, threshold : float
         Intensity units of ``image``.
     """
-    a = np.asarray(image).reshape(-1)
-    if a.size > sample:
-        step = a.size // sample + 1
-        a = a[::step]
-    a = a.astype(np.float64)
-    lo, hi = float(a.min()), float(a.max())
-    if hi <= lo:
-        raise VolumeError(f"the volume is constant (every voxel = {lo:g}); nothing to segment")
-    sel = a
-    t = lo
-    for _ in range(6):
-        if sel.size < 64 or sel.max() <= sel.min():
-            break
-        t_new = _otsu(sel)
-        above = sel[sel > t_new]
-        if above.size == 0:
-            break
-        t = t_new
-        sel = above
-        if sel.size <= max_fraction * a.size:
-            break
-    u = float(np.percentile(sel, upper_percentile)) if sel.size else hi
+    a = _intensity_sample(image, sample)
+    _tb, t, sel = _otsu_chain(a, max_fraction)
+    u = float(np.percentile(sel, upper_percentile)) if sel.size else float(a.max())
     if not u > t:
         raise VolumeError("the volume has no bright structure to segment (intensity statistics are degenerate)")
     k = math.sqrt(math.log(1.0 / tau))
     return 0.5 * (t + u), float((u - t) / (2.0 * k)), float(t)
+
+
+def estimate_background(image: np.ndarray, *, threshold: float | None = None, below: float | None = None,
+                        max_fraction: float = 0.15, fill_fraction: float = 0.05, sample: int = 4_000_000
+                        ) -> tuple[float, float]:
+    """Median and robust noise SD of the intensity class just below the vessels.
+
+    The class is the voxels between the last two thresholds of the Otsu chain of
+    :func:`estimate_vessel_statistics` (soft tissue in a CTA, where the first split is
+    air against anatomy; everything below the vessels when there is one split), or
+    below ``threshold`` when it is given. The SD is ``1.4826`` times the median
+    absolute deviation, so the vessels' partial-volume tails barely move it. A value that
+    more than ``fill_fraction`` of the class holds exactly (the constant that a cleaning or
+    a cropping step wrote outside its mask) is left out: it would make the noise look nil.
+
+    Returns
+    -------
+    median, noise_sd : float
+        Intensity units of ``image``.
+    """
+    a = _intensity_sample(image, sample)
+    if threshold is not None and below is not None:
+        t_below, t = float(below), float(threshold)
+    else:
+        t_below, t, _sel = _otsu_chain(a, max_fraction)
+        if threshold is not None:
+            t = float(threshold)
+            t_below = t_below if t_below < t else float(a.min())
+    bg = a[(a >= t_below) & (a < t)]
+    if bg.size < 16:
+        bg = a[a < t] if np.count_nonzero(a < t) >= 16 else a
+    # a value that many voxels hold exactly is a fill (a masked-out region), not a measurement
+    vals, counts = np.unique(bg, return_counts=True)
+    fills = vals[counts > fill_fraction * bg.size]
+    if fills.size:
+        rest = bg[~np.isin(bg, fills)]
+        bg = rest if rest.size >= 16 else bg
+    med = float(np.median(bg))
+    return med, float(1.4826 * np.median(np.abs(bg - med)))
+
+
+def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, background: float,
+                       exclude: np.ndarray | None = None, line_ratio: float = 0.5, min_sharpness: float = 0.3,
+                       max_shift_voxels: float = 0.75, chunk: int = 1_000_000) -> np.ndarray:
+    """Voxels on a bright tubular ridge of ``image`` brighter than ``floor``.
+
+    A voxel qualifies when its intensity exceeds ``floor`` and the eigenvalues
+    ``l1 <= l2 <= l3`` of the Hessian there (central differences in mm, so anisotropic
+    voxels are handled) describe a line: ``l2 < 0`` (a maximum across two directions)
+    and ``l3 > line_ratio * l2`` (the third curvature weaker: a line, not a blob), ``l2``
+    sharp (``-l2 e^2 > min_sharpness (I - background)``, ``e`` the voxel's extent along
+    the eigenvector, and the same for ``l1``: a blurred tube of radius about a voxel curves
+    that much across; along a thick vessel's wall only noise curves), and the
+    intensity's maximum across the line (along the eigenvectors of ``l1`` and ``l2``, from
+    the gradient and curvature) lies within ``max_shift_voxels`` of the voxel's centre
+    (its half width is 0.5; 0.75 lets both voxels of a line that runs between two
+    voxel centres qualify). At the
+    scale of one voxel this holds on the centre voxels of a bright tube of radius up to
+    about a voxel, not on the wall of a thick vessel (there the maximum lies inwards)
+    nor, once ``floor`` is several noise SDs above the background, on noise.
+
+    Parameters
+    ----------
+    image : (nz, ny, nx) float32
+        Enhanced intensities.
+    spacing_zyx : (3,) float, mm
+    floor : float
+        Intensity a ridge voxel must exceed.
+    background : float
+        Background intensity (the reference of ``min_sharpness``).
+    exclude : (nz, ny, nx) bool, optional
+        Voxels not examined (already segmented).
+
+    Returns
+    -------
+    (nz, ny, nx) bool
+    """
+    img = np.asarray(image, dtype=np.float32)
+    h = np.asarray(spacing_zyx, dtype=np.float64).reshape(3)
+    cand = img > np.float32(floor)
+    if exclude is not None:
+        cand &= ~exclude
+    # the border voxels have no central differences
+    cand[[0, -1], :, :] = False
+    cand[:, [0, -1], :] = False
+    cand[:, :, [0, -1]] = False
+    out = np.zeros(img.shape, bool)
+    inv_h = (1.0 / h).astype(np.float32)
+    flat = np.flatnonzero(cand)
+    del cand
+    ny, nx = img.shape[1], img.shape[2]
+    sz, sy = ny * nx, nx
+    f = img.reshape(-1)
+    inv = [np.float32(1.0 / (a * b)) for a, b in ((h[0], h[0]), (h[1], h[1]), (h[2], h[2]), (h[0], h[1]),
+                                                  (h[0], h[2]), (h[1], h[2]))]
+    for i in range(0, flat.size, chunk):
+        v = flat[i:i + chunk]
+        c2 = 2.0 * f[v]
+        H = np.empty((v.size, 3, 3), np.float32)
+        H[:, 0, 0] = (f[v + sz] + f[v - sz] - c2) * inv[0]
+        H[:, 1, 1] = (f[v + sy] + f[v - sy] - c2) * inv[1]
+        H[:, 2, 2] = (f[v + 1] + f[v - 1] - c2) * inv[2]
+        H[:, 0, 1] = H[:, 1, 0] = (f[v + sz + sy] - f[v + sz - sy] - f[v - sz + sy] + f[v - sz - sy]) * (0.25 * inv[3])
+        H[:, 0, 2] = H[:, 2, 0] = (f[v + sz + 1] - f[v + sz - 1] - f[v - sz + 1] + f[v - sz - 1]) * (0.25 * inv[4])
+        H[:, 1, 2] = H[:, 2, 1] = (f[v + sy + 1] - f[v + sy - 1] - f[v - sy + 1] + f[v - sy - 1]) * (0.25 * inv[5])
+        w, vec = np.linalg.eigh(H)
+        ok = (w[:, 1] < 0) & (w[:, 2] > line_ratio * w[:, 1])
+        v, w, vec = v[ok], w[ok], vec[ok]
+        g = np.stack([(f[v + sz] - f[v - sz]) * np.float32(0.5 / h[0]), (f[v + sy] - f[v - sy]) * np.float32(0.5 / h[1]),
+                      (f[v + 1] - f[v - 1]) * np.float32(0.5 / h[2])], axis=1)
+        height = f[v] - np.float32(background)
+        for j in (0, 1):
+            e = vec[:, :, j]
+            ext = 1.0 / np.max(np.abs(e) * inv_h[None, :], axis=1)  # mm of one voxel along e (its box)
+            # sharp across: a blurred tube of radius ~ one voxel curves by about its height
+            # over the background per voxel^2; along a thick vessel's wall only noise curves
+            keep = -w[:, j] * ext * ext > min_sharpness * height
+            # a ridge, not the shoulder of a thicker object: the maximum along e (from the
+            # gradient and the curvature) lies within max_shift_voxels of the centre
+            shift = np.einsum("ij,ij->i", g, e) / w[:, j]
+            keep &= np.abs(shift) <= max_shift_voxels * ext
+            v, w, vec, g, height = v[keep], w[keep], vec[keep], g[keep], height[keep]
+        out.reshape(-1)[v] = True
+    return out
 
 
 def _resolve_statistics(image, p: LevelSetParams):
@@ -317,7 +476,8 @@ def _time_step(p: LevelSetParams, h_min: float) -> float:
 
 
 def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = LevelSetParams(), *,
-                     init_mask: np.ndarray | None = None, progress=None) -> LevelSetResult:
+                     init_mask: np.ndarray | None = None, statistics_mask: np.ndarray | None = None,
+                     noise_region: np.ndarray | None = None, progress=None) -> LevelSetResult:
     """Segment vessels by the level set of §2.1.2.
 
     Parameters
@@ -329,6 +489,14 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
     params : LevelSetParams
     init_mask : (nz, ny, nx) bool, optional
         Initial inside region; default ``image >= init_threshold``.
+    statistics_mask : (nz, ny, nx) bool, optional
+        Voxels the intensity statistics (``m``, ``sigma``, threshold, background) are
+        estimated from; default all. The cleaning stage's ``keep``: what it filled in is
+        not data.
+    noise_region : (nz, ny, nx) bool, optional
+        Voxels whose noise differs from the rest's: the ones the enhancement changed (it
+        diffuses only near vessel-bright voxels). The thin-vessel completion estimates the
+        background noise in each part separately. Default: one part.
     progress : callable(n_done, n_total), optional
         Called after each batch of steps.
 
@@ -345,7 +513,13 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         raise VolumeError(f"image has shape {img.shape}; expected a 3-D array (z, y, x)")
     h = np.asarray(spacing_zyx, dtype=np.float64).reshape(3)
     h_min = float(h.min())
-    m, sd, thr = _resolve_statistics(img, params)
+    stats_img = img
+    if statistics_mask is not None:
+        sm = np.asarray(statistics_mask, dtype=bool)
+        if sm.shape != img.shape or not sm.any():
+            raise InputError(f"statistics_mask: expected a non-empty bool array of shape {img.shape}")
+        stats_img = img[sm]
+    m, sd, thr = _resolve_statistics(stats_img, params)
     if init_mask is None:
         init_mask = img >= thr
     else:
@@ -469,6 +643,10 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
                 converged = True
                 break
         phi = w_phi.numpy()
+    thin = {}
+    if params.thin_vessel_sd:
+        thin = _add_thin_vessels(phi, img, h, thr, float(params.thin_vessel_sd), int(params.thin_vessel_min_voxels),
+                                 statistics_mask, noise_region)
     if progress is not None:
         progress(n_iter, n_iter)
     report = {
@@ -477,8 +655,74 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         "init_voxels": n_init, "side_changes_per_window": history, "inside_voxels": int(np.count_nonzero(phi < 0)),
         "active_blocks_final": int(state["n"]), "block_steps": int(state["work"]), "device": device,
         "seconds_prepare": round(t_prep, 3), "seconds_total": round(time.perf_counter() - t0, 3),
+        **thin,
     }
     return LevelSetResult(phi, m, sd, thr, it, converged, report)
+
+
+def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, k: float, min_voxels: int,
+                      stats_mask: np.ndarray | None, noise_region: np.ndarray | None) -> dict:
+    """Join the thin-vessel ridges to ``phi`` in place (one-voxel tubes); returns report entries.
+
+    The background noise is estimated separately inside and outside ``noise_region`` (the
+    voxels the diffusion changed: its noise is lower than the data's), each part with its
+    own floor. A ridge voxel gets ``phi = -h_min / 2`` and its outside neighbours at most
+    ``+h_min / 2``, so the zero level passes halfway between them (S0 and the radius stage
+    see a tube one voxel wide).
+    """
+    from scipy import ndimage as ndi
+
+    t0 = time.perf_counter()
+    inside = phi < 0
+    step = max(1, img.size // 8_000_000)
+    flat = img.reshape(-1)[::step]
+
+    def sample(mask):  # a strided sample of the voxels of mask (None: all)
+        return flat if mask is None else flat[np.asarray(mask, bool).reshape(-1)[::step]]
+
+    t_below, _t, _sel = _otsu_chain(sample(stats_mask).astype(np.float64), 0.15)
+    t_below = t_below if t_below < threshold else float(img.min())
+    parts = [None] if noise_region is None else [np.asarray(noise_region, bool), ~np.asarray(noise_region, bool)]
+    ridge = np.zeros(img.shape, bool)
+    rep = {"thin_vessel_parts": []}
+    for part in parts:
+        sel = stats_mask if part is None else (part if stats_mask is None else part & stats_mask)
+        values = sample(sel)
+        if values.size < 64:
+            continue
+        bg, noise = estimate_background(values, threshold=threshold, below=t_below)
+        floor = bg + k * noise
+        rep["thin_vessel_parts"].append({"sampled_voxels": int(values.size), "background": bg,
+                                         "noise_sd": noise, "floor": floor})
+        if not (noise > 0 and floor < float(img.max())):
+            continue  # a constant part (a fill) has nothing to find
+        excl = inside if part is None else inside | ~part
+        ridge |= thin_vessel_ridges(img, h, floor=floor, background=bg, exclude=excl)
+    n_ridge = int(np.count_nonzero(ridge))
+    n = 0
+    if n_ridge:
+        idx = np.argwhere(ridge)
+        lo = np.maximum(idx.min(axis=0) - 1, 0)
+        hi = np.minimum(idx.max(axis=0) + 2, phi.shape)
+        del idx
+        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        r = ridge[box]
+        if min_voxels > 1:
+            # a vessel is a chain of ridge voxels; noise passes the test at isolated voxels
+            lab, n_lab = ndi.label(r, structure=np.ones((3, 3, 3), bool))
+            size = np.bincount(lab.reshape(-1), minlength=n_lab + 1)
+            size[0] = 0
+            r = size[lab] >= min_voxels
+            del lab
+        n = int(np.count_nonzero(r))
+        half = np.float32(0.5 * float(np.min(h)))
+        near = ndi.binary_dilation(r, structure=np.ones((3, 3, 3), bool)) & ~r & ~inside[box]
+        sub = phi[box]
+        sub[near] = np.minimum(sub[near], half)
+        sub[r] = -half
+    rep.update({"thin_vessel_ridge_voxels": n_ridge, "thin_vessel_voxels": n,
+                "thin_vessel_seconds": round(time.perf_counter() - t0, 3)})
+    return rep
 
 
 def _edge_map_warp(w_img, h, sd_mm: float, init_mask: np.ndarray, device: str):

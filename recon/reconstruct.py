@@ -293,13 +293,21 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
               "voxels": int(np.prod(volume.shape))}
     stage_info = {}
 
+    keep = None
     if p.clean.enabled:
-        image, _keep, info = st.run("clean", clean, image, h, p.clean)
+        image, keep, info = st.run("clean", clean, image, h, p.clean)
         stage_info["clean"] = info
+    diffused = None
     if p.enhance.enabled and p.enhance.steps > 0:
+        raw = image
         image, info = st.run("enhance", enhance, image, h, p.enhance, progress=None)
         stage_info["enhance"] = info
-    ls = st.run("levelset", segment_levelset, image, h, p.levelset, progress=None)
+        if p.levelset.thin_vessel_sd and info.get("roi_fraction", 1.0) < 1.0:
+            diffused = image != raw  # its noise is lower than the data's (see segment_levelset)
+        del raw
+    ls = st.run("levelset", segment_levelset, image, h, p.levelset, statistics_mask=keep, noise_region=diffused,
+                progress=None)
+    del keep, diffused
     stage_info["levelset"] = ls.report
     del image
     mask = ls.phi < 0

@@ -318,3 +318,89 @@ def test_zero_level_surface_closed_at_the_border():
     assert trimesh.Trimesh(v, f, process=True).is_watertight
     with pytest.raises(VolumeError, match="empty"):
         zero_level_surface(np.ones((5, 5, 5), np.float32), Volume(np.zeros((5, 5, 5))))
+
+
+# ----------------------------------------------------------------------------- thin vessels
+def _thick_and_thin(noise_sd, seed=0, r_thin=0.35):
+    from _vessel_volumes import render
+
+    spacing = (0.5, 0.5, 0.5)
+    shape = (24, 60, 80)
+    thick = (np.array([[-5.0, 8.07, 6.11], [45.0, 8.07, 6.11]]), 2.0)
+    # a thin vessel (radius 0.7 voxel) leaving the thick one, curving away from it
+    t = np.linspace(0.0, 1.0, 40)[:, None]
+    path = np.hstack([12.0 + 20.0 * t, 8.07 + 20.0 * t ** 0.8, 6.11 + 3.0 * np.sin(3 * t)])
+    thin = (path, r_thin)
+    return render(shape, spacing, [thick, thin], noise_sd=noise_sd, seed=seed), thick, thin
+
+
+@pytest.mark.parametrize("noise_sd", [5.0, 10.0])
+def test_thin_vessel_completion_keeps_a_subvoxel_tube(noise_sd):
+    """A tube of radius 0.7 voxel: the contour alone loses it, the ridge completion keeps it, adds nothing else."""
+    vol, thick, thin = _thick_and_thin(noise_sd)
+    h = vol.spacing_zyx
+    img, _ = enhance(vol.array, h, EnhanceParams(device="cpu"))
+    diffused = img != vol.array  # the diffusion runs near vessel-bright voxels only
+    path = thin[0][6:]  # away from the thick tube's wall
+    pts = np.vstack([path[i] + (path[i + 1] - path[i]) * s for i in range(len(path) - 1)
+                     for s in np.linspace(0, 1, 5, endpoint=False)])
+    idx = np.clip(np.rint(vol.physical_to_zyx(pts)).astype(int), 0, np.array(vol.shape) - 1)
+
+    def found(mask):
+        near = ndi.binary_dilation(mask, structure=np.ones((3, 3, 3), bool))
+        return float(near[idx[:, 0], idx[:, 1], idx[:, 2]].mean())
+
+    off = segment_levelset(img, h, LevelSetParams(device="cpu", thin_vessel_sd=None))
+    on = segment_levelset(img, h, LevelSetParams(device="cpu"), noise_region=diffused)
+    assert found(off.mask) < 0.3, found(off.mask)
+    assert found(on.mask) > 0.9, found(on.mask)
+    assert on.report["thin_vessel_voxels"] > 0
+    # every voxel the completion added lies on the thin tube (within 2 voxels of its axis: the
+    # ridge is two voxels wide where the axis runs between voxel centres)
+    added = np.argwhere(on.mask & ~off.mask)
+    d, _ = distance_to_truth(vol.zyx_to_physical(added.astype(float)), [thick, thin])
+    assert d.max() < 2 * 0.5, d.max()
+    # the thick tube's contour is unchanged: the completion only adds voxels outside it
+    assert np.all(on.mask[off.mask])
+
+
+def test_thin_vessel_completion_adds_nothing_to_noise_around_a_thick_tube():
+    vol, truth = straight_tube(radius=2.0, noise_sd=10.0)
+    img, _ = enhance(vol.array, vol.spacing_zyx, EnhanceParams(device="cpu"))
+    res = segment_levelset(img, vol.spacing_zyx, LevelSetParams(device="cpu"), noise_region=img != vol.array)
+    assert res.report["thin_vessel_voxels"] == 0, res.report
+
+
+def test_background_statistics_ignore_a_fill_value():
+    from recon.levelset import estimate_background
+
+    rng = np.random.default_rng(1)
+    img = rng.normal(60.0, 20.0, (40, 40, 40)).astype(np.float32)
+    img[:, :, :20] = 60.0  # half the volume filled with a constant (a cleaning step's fill)
+    img[18:22, 18:22, :] = 500.0  # a bright vessel
+    med, sd = estimate_background(img)
+    assert abs(med - 60.0) < 2.0 and abs(sd - 20.0) < 2.0, (med, sd)
+
+
+@pytest.mark.parametrize("pose", [0, 6])
+def test_clean_strips_the_phantom_box_walls(pose):
+    """The paper's phantom step: dilations then more erosions strip the box walls, keep the tubes.
+
+    The phantom's walls are 3 mm thick. The net erosion is (26 - 19) steps of ``sample_size``
+    voxels (0.6 mm): the paper's 0.25 gives 1.05 mm and leaves most of the walls; 1.25
+    gives 5.25 mm (the tubes are 6 mm or more inside the box's outer surface).
+    """
+    from recon.phantom import WALL_MM, simulate_scan, truth_sdf
+
+    scan = simulate_scan(pose, seed=0)
+    vol = scan.to_volume()
+    img = vol.array
+    lumen = scan.lumen_fraction > 0.5
+    far = truth_sdf(scan.voxel_centres().reshape(-1, 3), pose, band_mm=WALL_MM + 1).reshape(img.shape) > WALL_MM
+    wall = (img > 1000.0) & far  # bright and more than 3 mm from every tube: the walls
+    _out, keep, rep = clean(img, vol.spacing_zyx, CleanParams(enabled=True, sample_size=1.25))
+    assert keep[lumen].all()
+    assert np.count_nonzero(keep & wall) <= 0.005 * np.count_nonzero(wall), (np.count_nonzero(keep & wall), rep)
+    _out, keep, _rep = clean(img, vol.spacing_zyx, CleanParams(enabled=True))  # the paper's sample size 0.25
+    assert keep[lumen].all()
+    assert np.count_nonzero(keep & wall) > 0.5 * np.count_nonzero(wall)
