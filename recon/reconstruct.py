@@ -249,6 +249,19 @@ class _Stages:
         return out
 
 
+def _init_warp_quietly() -> None:
+    """Initialise Warp with its native start-up notices kept off stderr.
+
+    Without a CUDA driver Warp's C++ core prints a warning to file descriptor 2 at
+    initialisation, whatever ``warp.config.quiet`` says; the CLI's errors must stay one line.
+    """
+    from ._warp import get_warp
+    from .volume import _quiet_stderr
+
+    with _quiet_stderr():
+        get_warp()
+
+
 def _nothing_segmented(msg: str):
     return VolumeError(f"nothing was segmented: {msg}")
 
@@ -285,6 +298,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
 
     t_all = time.perf_counter()
     validate_volume(volume)
+    _init_warp_quietly()
     p = params
     h = volume.spacing_zyx
     image = np.asarray(volume.array, dtype=np.float32)

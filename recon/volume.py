@@ -366,18 +366,19 @@ def _read_sitk_file(path: Path) -> Volume:
 def _read_dicom_dir(path: Path) -> Volume:
     import SimpleITK as sitk
 
+    captured: list[str] = []
     try:
-        series = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))
+        with _quiet_stderr() as captured:  # GDCM warns on fd 2 when it finds no series
+            series = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))
+            files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), series[0]) if series else ()
     except RuntimeError as e:
-        raise VolumeError(f"{path}: cannot scan folder for DICOM ({_sitk_message(e)})") from None
+        raise VolumeError(f"{path}: cannot scan folder for DICOM ({_sitk_message(e, captured)})") from None
     if not series:
         raise VolumeError(f"{path}: folder holds no DICOM series; expected a volume file or a DICOM folder")
-    files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), series[0])
     if len(files) < 2:
         raise VolumeError(f"{path}: DICOM series {series[0]} has {len(files)} slice(s); expected a 3-D volume")
     reader = sitk.ImageSeriesReader()
     reader.SetFileNames(files)
-    captured: list[str] = []
     try:
         with _quiet_stderr() as captured:
             img = reader.Execute()

@@ -269,10 +269,25 @@ def _bad_inputs(tmp_path):
     p.write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 10 10 10\nElementType = MET_FLOAT\nElementDataFile = LOCAL\n"
                   + b"\0" * 100)
     cases["garbage"] = p
+    a = vol.array.copy()
+    a[2, 2, 2] = np.inf
+    p = tmp_path / "inf.npz"
+    np.savez(p, array=a, spacing=vol.spacing)
+    cases["inf"] = p
+    p = tmp_path / "4d.npz"
+    np.savez(p, array=np.random.rand(4, 5, 6, 7), spacing=np.ones(3))
+    cases["4d"] = p
+    p = tmp_path / "text.nii"
+    p.write_text("not a volume\n")
+    cases["not_a_volume"] = p
+    p = tmp_path / "empty_dicom_dir"
+    p.mkdir()
+    cases["empty_dir"] = p
     return cases
 
 
-@pytest.mark.parametrize("case", ["truncated", "2d", "nan", "constant", "nothing", "too_short", "missing", "garbage"])
+@pytest.mark.parametrize("case", ["truncated", "2d", "nan", "constant", "nothing", "too_short", "missing", "garbage",
+                                  "inf", "4d", "not_a_volume", "empty_dir"])
 def test_cli_bad_input_is_one_line_no_traceback_no_output(tmp_path, capfd, case):
     src = _bad_inputs(tmp_path)[case]
     out = tmp_path / f"out_{case}"
@@ -290,8 +305,15 @@ def test_cli_bad_options(tmp_path, capfd):
     vol, _ = straight_tube(radius=2.0)
     src = tmp_path / "v.npz"
     write_volume(vol, src)
+    bad_value = tmp_path / "bad_value.toml"
+    bad_value.write_text("[levelset]\ncfl = 2.0\n")
+    bad_key = tmp_path / "bad_key.toml"
+    bad_key.write_text("[levelset]\nthin_vessel = 3\n")
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("[levelset\n")
     for extra in (["--root", "1,2"], ["--root", "a,b,c"], ["--reverse", "x"], ["--levels", "9"],
-                  ["--config", str(tmp_path / "none.toml")], ["--device", "tpu"]):
+                  ["--config", str(tmp_path / "none.toml")], ["--device", "tpu"], ["--config", str(bad_value)],
+                  ["--config", str(bad_key)], ["--config", str(bad_toml)]):
         code = main(["reconstruct", str(src), "--out", str(tmp_path / "o"), *extra])
         err = capfd.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1, (extra, err)

@@ -185,3 +185,27 @@ def test_import_recon_stays_light():
     code = "import sys, recon.volume; print(any(m in sys.modules for m in ('SimpleITK', 'warp')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_public_api_is_exported_lazily():
+    """``recon`` exports the pipeline's API; importing it loads none of the heavy libraries."""
+    import subprocess
+
+    code = ("import sys, recon; heavy = [m for m in ('scipy', 'skimage', 'SimpleITK', 'warp', 'vtk', 'trimesh') "
+            "if m in sys.modules]; print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", out.stdout
+    import recon
+    from recon.reconstruct import ReconstructParams, reconstruct
+    from recon.volume import Volume, read_volume
+
+    assert (recon.Volume, recon.read_volume, recon.reconstruct, recon.ReconstructParams) == (
+        Volume, read_volume, reconstruct, ReconstructParams)
+    for name in recon.__all__:
+        assert getattr(recon, name) is not None
+    import recon.clean
+    import recon.enhance
+
+    assert recon.clean.CleanParams is recon.CleanParams and recon.enhance.EnhanceParams is recon.EnhanceParams
+    with pytest.raises(AttributeError):
+        recon.not_a_name  # noqa: B018
