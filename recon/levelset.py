@@ -44,7 +44,6 @@ import numpy as np
 
 from .errors import InputError, VolumeError
 
-
 __all__ = ["LevelSetParams", "LevelSetResult", "estimate_vessel_statistics", "estimate_background",
            "thin_vessel_ridges", "segment_levelset", "zero_level_surface", "levelset_step_numpy", "edge_map"]
 
@@ -247,11 +246,12 @@ def estimate_background(image: np.ndarray, *, threshold: float | None = None, be
 
     The class is the voxels between the last two thresholds of the Otsu chain of
     :func:`estimate_vessel_statistics` (soft tissue in a CTA, where the first split is
-    air against anatomy; everything below the vessels when there is one split), or
-    below ``threshold`` when it is given. The SD is ``1.4826`` times the median
-    absolute deviation, so the vessels' partial-volume tails barely move it. A value that
-    more than ``fill_fraction`` of the class holds exactly (the constant that a cleaning or
-    a cropping step wrote outside its mask) is left out: it would make the noise look nil.
+    air against anatomy; everything below the vessels when there is one split); with
+    ``threshold`` given, up to it instead; with ``below`` as well, from ``below`` to it.
+    The SD is ``1.4826`` times the median absolute deviation, so the vessels'
+    partial-volume tails barely move it. A value that more than ``fill_fraction`` of the
+    class holds exactly (the constant that a cleaning or a cropping step wrote outside its
+    mask) is left out: it would make the noise look nil.
 
     Returns
     -------
@@ -346,7 +346,8 @@ def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, backgrou
         w, vec = np.linalg.eigh(H)
         ok = (w[:, 1] < 0) & (w[:, 2] > line_ratio * w[:, 1])
         v, w, vec = v[ok], w[ok], vec[ok]
-        g = np.stack([(f[v + sz] - f[v - sz]) * np.float32(0.5 / h[0]), (f[v + sy] - f[v - sy]) * np.float32(0.5 / h[1]),
+        g = np.stack([(f[v + sz] - f[v - sz]) * np.float32(0.5 / h[0]),
+                      (f[v + sy] - f[v - sy]) * np.float32(0.5 / h[1]),
                       (f[v + 1] - f[v - 1]) * np.float32(0.5 / h[2])], axis=1)
         height = f[v] - np.float32(background)
         for j in (0, 1):

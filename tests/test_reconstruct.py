@@ -286,6 +286,28 @@ def _bad_inputs(tmp_path):
     return cases
 
 
+def test_cli_length_scale_for_data_in_other_units(tmp_path, capfd):
+    """The same Y in units ten times smaller: the paper's lengths prune it all, scaled per voxel they find it."""
+    vol, _ = y_shape(noise_sd=8.0)
+    small = Volume(vol.array, spacing=vol.spacing * 0.1, origin=vol.origin * 0.1, direction=vol.direction)
+    src = tmp_path / "y_small.npz"
+    write_volume(small, src)
+    assert main(["reconstruct", str(src), "--out", str(tmp_path / "plain"), "--no-mesh", "--device", "cpu"]) == 2
+    assert "nothing was segmented" in capfd.readouterr().err and not (tmp_path / "plain").exists()
+    for scale in ("voxel", str(0.05 / 0.6)):
+        out = tmp_path / f"scaled_{scale}"
+        assert main(["reconstruct", str(src), "--out", str(out), "--no-mesh", "--device", "cpu",
+                     "--length-scale", scale]) == 0
+        g = read_graph(out / "graph.json")
+        s = g.summary()
+        assert (s["joints"], s["ends"], s["cycles"]) == (1, 3, 0), s
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["params"]["centerline"]["min_leaf_mm"] == pytest.approx(5.0 * 0.05 / 0.6)
+    capfd.readouterr()
+    assert main(["reconstruct", str(src), "--out", str(tmp_path / "bad"), "--length-scale", "-1"]) == 2
+    assert len(capfd.readouterr().err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("case", ["truncated", "2d", "nan", "constant", "nothing", "too_short", "missing", "garbage",
                                   "inf", "4d", "not_a_volume", "empty_dir"])
 def test_cli_bad_input_is_one_line_no_traceback_no_output(tmp_path, capfd, case):

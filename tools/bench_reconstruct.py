@@ -202,6 +202,8 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-iterations", type=int, default=10,
                     help="steps of skimage's morphological GAC (projected to our iteration count)")
     ap.add_argument("--no-peers", action="store_true", help="time only our pipeline")
+    ap.add_argument("--thin-vessel-sd", default=None,
+                    help="levelset.thin_vessel_sd (noise SDs; 'none' turns the thin-vessel completion off)")
     ap.add_argument("--json", help="write all figures to this JSON file")
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.split(","))
@@ -217,6 +219,11 @@ def main(argv=None) -> int:
           f"made in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     vol = Volume(img, spacing=spacing, source="bench_reconstruct")
     params = ReconstructParams(mesh_levels=None, device=args.device)
+    if args.thin_vessel_sd is not None:
+        from dataclasses import replace
+
+        k = None if str(args.thin_vessel_sd).lower() in ("none", "off", "0") else float(args.thin_vessel_sd)
+        params = replace(params, levelset=replace(params.levelset, thin_vessel_sd=k))
     # warm the Warp kernels (compilation is cached on disk; not part of the timing)
     small = Volume(img[:32, :64, :64].copy(), spacing=spacing)
     try:
@@ -236,7 +243,9 @@ def main(argv=None) -> int:
                "threads": os.environ.get("VASCSIM_THREADS") or os.cpu_count(),
                "ours": ours, "ours_total": {**total, "peak_mb": ours_peak, "process_baseline_mb": base_mb},
                "levelset_iterations": st["levelset"]["iterations"], "levelset_converged": st["levelset"]["converged"],
-               "graph": res.report["graph"], "counts": res.report["counts"]}
+               "graph": res.report["graph"], "counts": res.report["counts"],
+               "thin_vessels": {k: v for k, v in st["levelset"].items() if k.startswith("thin_vessel")},
+               "thin_vessel_sd": params.levelset.thin_vessel_sd}
     peers = {}
     if not args.no_peers:
         from recon.enhance import enhance
@@ -282,6 +291,10 @@ def main(argv=None) -> int:
     print(f"\nlevel set: {st['levelset']['iterations']} iterations (converged={st['levelset']['converged']}); "
           f"graph {json.dumps(res.report['graph'])}; inside voxels {res.report['counts']['inside_voxels']}; "
           f"device {figures['device']}")
+    tv = figures["thin_vessels"]
+    print(f"thin-vessel completion (thin_vessel_sd={params.levelset.thin_vessel_sd}): "
+          f"{tv.get('thin_vessel_voxels', 0)} voxels added in {tv.get('thin_vessel_seconds', 0.0)} s "
+          "(part of the level-set stage)")
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=1, default=float))
     return 0

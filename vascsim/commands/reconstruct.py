@@ -6,6 +6,7 @@ import json
 import sys
 
 NAME = "reconstruct"
+PAPER_VOXEL_MM = 0.6  # in-plane voxel of the paper's CTA, the scale its §3.1 lengths were set for
 HELP = ("segment a CTA/MRA volume (NIfTI, NRRD, MHA, DICOM folder, .npz) into a directed vascular graph, "
         "its level-set iso-surface S0 and the smooth surface")
 
@@ -14,6 +15,10 @@ def add_arguments(p):
     p.add_argument("volume", help="volume file (.nii, .nii.gz, .nrrd, .mha, .mhd, .npz) or DICOM series folder")
     p.add_argument("--out", required=True, help="output folder (refused if not empty, unless --force)")
     p.add_argument("--config", help="TOML file of stage parameters ([enhance], [levelset], [centerline], ...)")
+    p.add_argument("--length-scale", metavar="F",
+                   help="multiply every length parameter (the *_mm values, SDs, pruning and gap lengths, radius "
+                        "range) by F, after --config: for data whose unit or voxel is not CTA's; 'voxel' = the "
+                        "smallest spacing / 0.6 (the paper's settings per voxel)")
     p.add_argument("--levels", type=int, default=None,
                    help="Catmull-Clark levels of the smooth surface (default 2, or mesh_levels of --config)")
     p.add_argument("--no-mesh", action="store_true", help="stop after the graph (no smooth surface)")
@@ -105,7 +110,14 @@ def run(args) -> int:
         changes["device"] = args.device
     if changes:
         params = replace(params, **changes)
+    scale = None
+    if args.length_scale:
+        if args.length_scale.strip().lower() != "voxel":
+            scale = _floats(args.length_scale, "--length-scale", 1)[0]
+            params = params.scaled_lengths(scale)  # InputError unless > 0
     volume = read_volume(args.volume)
+    if args.length_scale and scale is None:
+        params = params.scaled_lengths(float(min(volume.spacing)) / PAPER_VOXEL_MM)
     result = reconstruct(volume, params, progress=_Bars())
     with staged_output_dir(out, force=args.force) as tmp:
         from recon.polymesh import PolyMesh, write_stl
