@@ -321,22 +321,18 @@ def test_y_reaches_each_end(yscene, mode, target):
     _check_run(run_scenario(yscene, target=target, mode=mode, steps=4000, drive=FAST), f"Y end {target} {mode}")
 
 
-# MuJoCo's soft contacts let a constraint leak (1 - d) of the unconstrained acceleration; the tip of
-# the wire weighs ~1e-4 kg (effective), so 0.02-0.04 N of bending load is ~300 m/s^2 and the tip
-# sinks ~0.5-0.9 mm into the scene's wall capsules (solimp 0.99-0.9999, solref 2 ms): its axis
-# then leaves the lumen by more than its radius. A scene (scenes.mjcf) property; the query mode's
-# penalty is set in N/m and keeps the same runs within tens of micrometres.
-NATIVE_SOFT = pytest.mark.xfail(
-    reason="scene wall contacts (MuJoCo soft constraints) let the light wire tip sink past the lumen "
-           "by more than its radius under a few 0.01 N; see NATIVE_SOFT", strict=False)
+# Native mode used to fail here: MuJoCo's soft contacts let the light tip (~1e-4 kg effective) sink
+# 0.5-0.9 mm into the wall capsules under a few 0.01 N, because the wire's default contact
+# parameters were averaged with the wall's. Since the scene gives the walls priority (scenes
+# f20a512: the contacts take the wall's solref/solimp), both modes stay within the wire's radius.
 
 
-@pytest.mark.parametrize("mode", ["query", pytest.param("native", marks=NATIVE_SOFT)])
+@pytest.mark.parametrize("mode", ["query", "native"])
 def test_loop_reaches_the_outlet(loop, mode):
     _check_run(run_scenario(loop, target=3, mode=mode, steps=6000, drive=FAST), f"loop {mode}")
 
 
-@pytest.mark.parametrize("mode", ["query", pytest.param("native", marks=NATIVE_SOFT)])
+@pytest.mark.parametrize("mode", ["query", "native"])
 @pytest.mark.parametrize("target", [1, 3])
 def test_aorta_reaches_each_iliac(aorta, mode, target):
     ends = reachable_ends(aorta.graph, aorta.lumen, inlet_node=aorta.inlet_node, wire_radius_mm=0.4445,
@@ -353,7 +349,7 @@ def test_deterministic_for_a_seed(yscene):
     for k in ("step_tip_mm", "position_mm", "penetration_mm", "applied_force_n", "step_ctrl_spin"):
         np.testing.assert_array_equal(a.arrays[k], b.arrays[k])
     skip = {"wall_seconds", "cpu_seconds", "steps_per_second", "real_time_factor", "point_queries_per_second",
-            "time_per_step_us"}
+            "time_per_step_us", "cpu_steps_per_second", "cpu_time_per_step_us"}
     assert {k: v for k, v in a.summary.items() if k not in skip} == {k: v for k, v in b.summary.items() if k not in skip}
     assert not np.array_equal(a.arrays["frame_points_mm"], c.arrays["frame_points_mm"])
 

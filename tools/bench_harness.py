@@ -126,28 +126,58 @@ def harness_case(scene, mode: str, steps: int, speed: float) -> dict:
             "real_time_factor": s["real_time_factor"]}
 
 
-def batch_case(scene_dir: Path, device: str, wires: int, steps: int, speed: float) -> dict:
+def export_batch(scene, out: Path) -> Path:
+    """A small folder for the batch case on another machine (the BraVa scene is 324 MB; this is
+    ~1 MB): ``vessel.npz`` with the lumen arrays only and ``wire.mjb``, the query-mode wire-only
+    model (:func:`vascsim.scenario.lean_model`, with the scene's inlet and end sites), saved by this
+    MuJoCo version (load it with the same version)."""
+    import mujoco
+
+    from vascsim.scenario import lean_model
+
+    out.mkdir(parents=True, exist_ok=True)
+    lean = lean_model(scene)
+    if lean is None:
+        raise SystemExit("bench_harness: the scene's wire cannot be rebuilt alone (lean_model)")
+    np.savez_compressed(out / "vessel.npz", **{k: v for k, v in scene.lumen.items()})
+    mujoco.mj_saveModel(lean, str(out / "wire.mjb"), None)
+    (out / "info.json").write_text(json.dumps({"scene": str(scene.path), "mujoco": mujoco.__version__,
+                                               "lumen_primitives": int(len(scene.lumen["lumen_p0"])),
+                                               "nv": int(lean.nv)}, indent=1))
+    return out
+
+
+def batch_case(batch_dir: Path, device: str, wires: int, steps: int, speed: float) -> dict:
+    """K copies of the wire-only model, stepped on the CPU, one query launch per step for all their
+    points on ``device`` (``MonitorBatch``), query mode."""
     import mujoco
 
     from vascsim.harness import MonitorBatch
+    from vascsim.navigation import stabilise_servos
     from vascsim.query import VesselQuery
 
-    q = VesselQuery.from_scene(scene_dir, device=device)
+    q = VesselQuery.from_scene(batch_dir, device=device)
+    base = mujoco.MjModel.from_binary_path(str(batch_dir / "wire.mjb"))
     pairs = []
     for _ in range(wires):
-        m = mujoco.MjModel.from_xml_path(str(scene_dir / "scene.xml"))
+        m = mujoco.MjModel.from_binary_path(str(batch_dir / "wire.mjb"))
+        stabilise_servos(m)
         pairs.append((m, mujoco.MjData(m)))
     batch = MonitorBatch(pairs, q, mode="query")
-    for mon in batch.monitors:
-        mon.data.ctrl[mon.chain.push_actuator] = speed
-    batch.step()
-    t0 = time.perf_counter()
+    for k, mon in enumerate(batch.monitors):
+        mon.data.ctrl[mon.chain.push_actuator] = speed * (1.0 + 0.1 * k / max(1, wires))   # not all in lockstep
+    for _ in range(3):
+        batch.step()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         batch.step()
-    wall = time.perf_counter() - t0
-    return {"device": device, "wires": wires, "points": batch.n_points,
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    stable = all(bool(np.all(np.isfinite(mon.data.qpos))) for mon in batch.monitors)
+    return {"device": device, "wires": wires, "points": batch.n_points, "steps": steps, "nv": int(base.nv),
             "wire_steps_per_second": wires * steps / wall, "batch_steps_per_second": steps / wall,
-            "point_queries_per_second": batch.n_points * steps / wall}
+            "cpu_wire_steps_per_second": wires * steps / cpu,
+            "point_queries_per_second": batch.n_points * steps / wall, "wall_s": wall, "cpu_s": cpu,
+            "query_s_per_batch_step": batch.query_seconds / max(batch.queries, 1), "stable": stable}
 
 
 def main(argv=None) -> int:
@@ -157,10 +187,29 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-m-s", type=float, default=0.02, help="push speed (default 0.02 m/s)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="warp device of the queries for the batch case")
-    ap.add_argument("--wires", type=int, default=0, help="wires in the batch case (0: skip it)")
+    ap.add_argument("--wires", default="0", help="wires in the batch case (0: skip it; with --batch-dir a list: 1,8,32)")
     ap.add_argument("--cache", default=tempfile.gettempdir(), help="folder for the built BraVa scene")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--export-batch", default=None, metavar="DIR",
+                    help="write the small batch folder (lumen arrays + wire-only model) for another machine, then stop")
+    ap.add_argument("--batch-dir", default=None, metavar="DIR",
+                    help="run only the batch case from a folder written by --export-batch (no BraVa build)")
+    ap.add_argument("--batch-steps", type=int, default=None, help="steps of the batch case (default steps // 5, >= 200)")
     args = ap.parse_args(argv)
+    if args.batch_dir:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        out = []
+        for k in sorted({max(1, int(x)) for x in str(args.wires).split(",")}):
+            out.append(batch_case(Path(args.batch_dir), args.device, k, args.batch_steps or max(200, args.steps // 5),
+                                  args.speed_m_s))
+            b = out[-1]
+            print(f"batch ({b['device']}, {b['wires']} wires, {b['points']} points/step, {b['steps']} steps): "
+                  f"{b['wire_steps_per_second']:.0f} wire-steps/s wall, {b['cpu_wire_steps_per_second']:.0f} per CPU s, "
+                  f"{b['point_queries_per_second']:.3g} point queries/s, query {b['query_s_per_batch_step'] * 1e6:.0f} us "
+                  f"per batch step, stable {b['stable']}", flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"batch": out, "args": vars(args)}, indent=1))
+        return 0
     if not (DATA / "brava" / "P1_whole_brain_BraVa.swc").is_file() or \
             not (DATA / "cathsim-low-tort" / "low_tort.xml").is_file():
         print(f"bench_harness: needs {DATA}/brava and {DATA}/cathsim-low-tort", file=sys.stderr)
@@ -172,6 +221,9 @@ def main(argv=None) -> int:
 
     scene_dir = build_brava(Path(args.cache), args.wire)
     scene = load_scene(scene_dir)
+    if args.export_batch:
+        print(f"[bench] batch folder: {export_batch(scene, Path(args.export_batch))}")
+        return 0
     ours = mujoco.MjModel.from_xml_path(str(scene_dir / "scene.xml"))
     cath = cathsim_model(args.wire, scene_dir / "scene.xml")
     info = {"ours": {"ngeom": int(ours.ngeom), "nv": int(ours.nv), "lumen_primitives": int(len(scene.lumen["lumen_p0"]))},
@@ -184,8 +236,10 @@ def main(argv=None) -> int:
         res["ours bare"].append(plain_push(ours, args.steps, args.speed_m_s))
         print(f"[bench] repeat {rep + 1}/{args.repeats} done", file=sys.stderr)
     best = {k: max(v, key=lambda r: r["steps_per_second"]) for k, v in res.items()}
-    if args.wires > 0:
-        best["batch"] = batch_case(scene_dir, args.device, args.wires, max(200, args.steps // 5), args.speed_m_s)
+    wires = max(int(x) for x in str(args.wires).split(","))
+    if wires > 0:
+        bdir = export_batch(scene, Path(args.cache) / f"vascsim_bench_batch_{args.wire}")
+        best["batch"] = batch_case(bdir, args.device, wires, args.batch_steps or max(200, args.steps // 5), args.speed_m_s)
     cs = best["cathsim"]["steps_per_second"]
     h = float(ours.opt.timestep)
     print(f"\nBraVa whole-brain scene ({info['ours']['ngeom']} geoms, {info['ours']['lumen_primitives']} lumen "

@@ -1188,6 +1188,7 @@ class MonitorBatch:
             lo += n
             self.monitors.append(mon)
         self.queries = 0
+        self.query_seconds = 0.0      # wall seconds of the query launches (copies and sync included)
         self._mj = mujoco
 
     @property
@@ -1199,7 +1200,9 @@ class MonitorBatch:
         for mon in self.monitors:
             mj.mj_step1(mon.model, mon.data)
             mon._gather()
+        t0 = time.perf_counter()
         self.stage.run(warm=self.queries > 0)
+        self.query_seconds += time.perf_counter() - t0
         self.queries += 1
         out = []
         for mon in self.monitors:

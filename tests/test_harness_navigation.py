@@ -1,0 +1,75 @@
+"""Navigation through sharp turns (vascsim.navigation.Driver on scenes.build scenes, query mode).
+
+Truth: a side branch leaving a straight vessel at 65 degrees, with the straight continuation as the
+wrong way; the tip has to be turned into the side branch at the joint and must not take the
+straight branch (its centreline is the x axis: the tip stays off it once past the joint).
+
+Known limit (``test_basilar_tip_of_the_demo_network``, strict xfail): the 0.035" preset's 45-degree
+bend is spread over its 30 mm soft tip (a radius of curvature of ~38 mm), so at a 62-degree
+T-junction into 1.3 mm vessels (the demo network's basilar tip) the tip cannot point into either
+branch; retracting and retrying with another roll, and sweeping every roll while creeping in (tried,
+not kept), do not get it in. A more sharply shaped tip (a wire option of ``scenes``) would.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+pytest.importorskip("warp")
+
+from recon.graph import VascularGraph  # noqa: E402
+from vascsim.navigation import DriveParams  # noqa: E402
+from vascsim.scenario import load_scene, run_scenario  # noqa: E402
+
+FAST = DriveParams(push_speed_m_s=0.045)
+
+
+def side_branch_graph(angle_deg: float, side_mm: float):
+    """Parent 30 mm along +x into a joint at the origin, a straight 40 mm continuation (the wrong
+    way) and a side branch of ``side_mm`` leaving at ``angle_deg`` in the xy plane (the target)."""
+    g = VascularGraph()
+    t = math.radians(angle_deg)
+    end = np.array([side_mm * math.cos(t), side_mm * math.sin(t), 0.0])
+    a, j, c, e = (g.add_node(p) for p in ([-30, 0, 0], [0, 0, 0], [40, 0, 0], end))
+    g.add_branch(a, j, np.linspace([-30, 0, 0], [0, 0, 0], 16), 2.0)
+    g.add_branch(j, c, np.linspace([0, 0, 0], [40, 0, 0], 20), 1.8)
+    g.add_branch(j, e, np.linspace([0, 0, 0], end, 14), 1.5)
+    return g.validate(), e
+
+
+def _scene(tmp_path_factory, name, graph):
+    from scenes.build import build_scene
+
+    d = tmp_path_factory.mktemp("nav") / name
+    d.mkdir()
+    build_scene(graph, None, d, formats=("mjcf",), wire="0.035")
+    return load_scene(d)
+
+
+def test_tip_turned_into_a_65_degree_side_branch(tmp_path_factory):
+    g, end = side_branch_graph(65.0, 25.0)
+    scene = _scene(tmp_path_factory, "side65", g)
+    res = run_scenario(scene, target=end, mode="query", steps=5000, seed=0, drive=FAST)
+    s = res.summary
+    assert s["reached_target"], f"stopped ({s['stop_reason']}) at {s['progress_mm']:.1f} of {s['path_length_mm']:.1f} mm"
+    assert not s["escaped"] and s["max_excursion_mm"] <= s["wire"]["radius_mm"]
+    # never down the straight branch: past the joint, the tip is off the x axis
+    tip = res.arrays["step_tip_mm"]
+    past = tip[:, 0] > 4.0
+    assert past.any()
+    assert np.all(np.hypot(tip[past, 1], tip[past, 2]) > 1.8)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the 45-degree preset tip (bend spread over 30 mm) cannot point into a "
+                                       "62-degree T-junction of 1.3 mm vessels; see the module docstring")
+def test_basilar_tip_of_the_demo_network(tmp_path_factory):
+    from recon.examples import demo_graph
+
+    scene = _scene(tmp_path_factory, "demo", demo_graph())
+    res = run_scenario(scene, target="pca_l", mode="query", steps=8000, seed=0, drive=FAST)
+    assert res.summary["reached_target"]
