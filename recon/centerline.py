@@ -31,8 +31,8 @@ import numpy as np
 from .errors import InputError
 from .graph import VascularGraph
 
-__all__ = ["CenterlineParams", "skeleton_to_graph", "prune_leaves", "connect_gaps", "smooth_branches",
-           "merge_degree_two", "extend_open_ends"]
+__all__ = ["CenterlineParams", "skeleton_to_graph", "prune_leaves", "collapse_bubbles", "connect_gaps",
+           "smooth_branches", "merge_degree_two", "extend_open_ends"]
 
 
 @dataclass(frozen=True)
@@ -344,6 +344,32 @@ def prune_leaves(g: VascularGraph, *, min_leaf_mm: float, keep: set | None = Non
                     g.nodes.pop(n, None)
                     g.attrs.get("node_kind", {}).pop(n, None)
         merge_degree_two(g, keep=keep)
+    return removed
+
+
+def collapse_bubbles(g: VascularGraph, *, max_mm: float) -> int:
+    """Remove the extra branches of short parallel pairs (in place); returns branches removed.
+
+    Two or more branches between the same two nodes, the longer ones shorter than
+    ``max_mm``, enclose a tunnel through the segmentation a few voxels long (two touching
+    thin tubes, a one-voxel hole in a thin tube), not a vessel loop: the shortest branch
+    is kept. Rings of two branches longer than ``max_mm`` are left alone.
+    """
+    groups: dict[tuple[int, int], list[int]] = {}
+    for b in g.branches.values():
+        if b.source != b.target:
+            groups.setdefault((min(b.source, b.target), max(b.source, b.target)), []).append(b.id)
+    removed = 0
+    for ids in groups.values():
+        if len(ids) < 2:
+            continue
+        ids = sorted(ids, key=lambda i: g.branches[i].length)
+        for i in ids[1:]:
+            if g.branches[i].length < max_mm:
+                del g.branches[i]
+                removed += 1
+    if removed:
+        merge_degree_two(g)
     return removed
 
 

@@ -6,7 +6,8 @@
 2. ``enhance``    flux-based anisotropic diffusion                    :mod:`recon.enhance`
 3. ``levelset``   threshold-initialised level set; S0 by marching cubes :mod:`recon.levelset`
 4. ``skeleton``   homotopic thinning in distance order                :mod:`recon.skeleton`
-5. ``centerline`` branches/joints/ends, pruning, gaps, smoothing      :mod:`recon.centerline`
+5. ``centerline`` branches/joints/ends, pruning (leaves; short parallel pairs), gaps,
+                  smoothing                                           :mod:`recon.centerline`
 6. ``radius``     circles grown in the cross-section planes (on the level set's
                   partial-volume coverage, so walls are placed between voxels) :mod:`recon.radius`
 7. ``orient``     flow directions from a root                         :mod:`recon.orientation`
@@ -36,8 +37,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from .centerline import (CenterlineParams, connect_gaps, extend_open_ends, prune_leaves, skeleton_to_graph,
-                         smooth_branches)
+from .centerline import (CenterlineParams, collapse_bubbles, connect_gaps, extend_open_ends, prune_leaves,
+                         skeleton_to_graph, smooth_branches)
 from .clean import CleanParams
 from .enhance import EnhanceParams
 from .errors import InputError, VolumeError
@@ -342,6 +343,9 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
         g = skeleton_to_graph(skel, dist, volume)
         raw = g.summary()
         n_pruned = prune_leaves(g, min_leaf_mm=c.min_leaf_mm)
+        n_bubbles = collapse_bubbles(g, max_mm=c.min_leaf_mm)
+        if n_bubbles:
+            n_pruned += prune_leaves(g, min_leaf_mm=c.min_leaf_mm)
         n_joined = connect_gaps(g, max_gap_mm=c.max_gap_mm, max_angle_deg=c.max_gap_angle_deg,
                                 tangent_mm=c.tangent_mm)
         if n_joined:
@@ -355,7 +359,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
         smooth_branches(g, sd_mm=sd, sample_mm=step)
         g.attrs.pop("node_kind", None)
         g.attrs.pop("isolated_voxels", None)
-        return g, {"raw": raw, "pruned_branches": n_pruned, "gap_joins": n_joined, "extended_ends": n_ext,
+        return g, {"raw": raw, "pruned_branches": n_pruned, "bubbles_collapsed": n_bubbles, "gap_joins": n_joined, "extended_ends": n_ext,
                    "smooth_sd_mm": sd, "sample_mm": step}
 
     g, info = st.run("centerline", centerline_stage)

@@ -7,7 +7,8 @@ from hypothesis import strategies as st
 from scipy import ndimage as ndi
 from skimage.measure import euler_number, label
 
-from recon.centerline import (connect_gaps, merge_degree_two, prune_leaves, skeleton_to_graph, smooth_branches)
+from recon.centerline import (collapse_bubbles, connect_gaps, merge_degree_two, prune_leaves, skeleton_to_graph,
+                              smooth_branches)
 from recon.graph import VascularGraph
 from recon.skeleton import SkeletonParams, is_simple_reference, simple_point_tables, skeletonize
 from recon.volume import Volume
@@ -187,6 +188,33 @@ def test_pruning_removes_short_leaves_but_keeps_long_ones():
     s = g.summary()
     assert removed >= 1
     assert s["ends"] == 3 and s["joints"] == 1
+    g.validate()
+
+
+def test_collapse_bubbles_removes_short_parallel_pairs_keeps_rings():
+    def arc(p0, p1, bulge, n=20):
+        t = np.linspace(0, 1, n)[:, None]
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        return p0 + t * (p1 - p0) + np.sin(np.pi * t) * np.asarray(bulge, float)
+
+    g = VascularGraph()
+    a, b, c, d = (g.add_node(p) for p in ([0, 0, 0], [10, 0, 0], [11, 0, 0], [20, 0, 0]))
+    g.add_branch(a, b, arc([0, 0, 0], [10, 0, 0], [0, 0, 0]), 1.0)
+    # a 1 mm bubble (two branches between b and c: a tunnel through the segmentation)
+    g.add_branch(b, c, arc([10, 0, 0], [11, 0, 0], [0, 0.2, 0]), 0.5)
+    g.add_branch(b, c, arc([10, 0, 0], [11, 0, 0], [0, -0.3, 0]), 0.5)
+    g.add_branch(c, d, arc([11, 0, 0], [20, 0, 0], [0, 0, 0]), 1.0)
+    # a ring of two 15 mm branches (a vessel loop)
+    e, f = g.add_node([0, 30, 0]), g.add_node([10, 30, 0])
+    g.add_branch(e, f, arc([0, 30, 0], [10, 30, 0], [0, 5, 0]), 1.0)
+    g.add_branch(e, f, arc([0, 30, 0], [10, 30, 0], [0, -5, 0]), 1.0)
+    assert g.summary()["cycles"] == 2
+    assert collapse_bubbles(g, max_mm=5.0) == 1
+    s = g.summary()
+    assert s["cycles"] == 1 and s["components"] == 2 and s["joints"] == 0
+    # the bubble's shorter side is kept and merged into one straight branch from a to d
+    line = [br for br in g.branches.values() if {br.source, br.target} == {a, d}]
+    assert len(line) == 1 and np.abs(line[0].points[:, 1]).max() <= 0.2 + 1e-9
     g.validate()
 
 
