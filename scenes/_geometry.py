@@ -138,25 +138,32 @@ def candidate_pairs(query_points, query_radius, prim_a, prim_b, prim_reach, *, c
     bound = 0.5 * np.linalg.norm(prim_b - prim_a, axis=1) + np.broadcast_to(np.asarray(prim_reach, float), (len(mid),))
     qr = np.broadcast_to(np.asarray(query_radius, float), (len(qp),))
     level = np.floor(np.log2(np.maximum(bound, 1e-12))).astype(np.int64)
+    # queries grouped by radius too, so one search radius (the group's largest) fits every query
+    # of a group within a factor of 2; cKDTree.sparse_distance_matrix returns the pairs as arrays
+    qlevel = np.floor(np.log2(np.maximum(qr, 1e-12))).astype(np.int64)
+    qgroups = [np.nonzero(qlevel == ql)[0] for ql in np.unique(qlevel)]
     out_q, out_p = [], []
     for lv in np.unique(level):
         ids = np.nonzero(level == lv)[0]
         tree = cKDTree(mid[ids])
         bmax = float(bound[ids].max())
-        for lo in range(0, len(qp), chunk):
-            q = qp[lo:lo + chunk]
-            hits = tree.query_ball_point(q, qr[lo:lo + chunk] + bmax)
-            counts = np.fromiter((len(h) for h in hits), np.int64, len(hits))
-            if not counts.sum():
-                continue
-            qi = np.repeat(np.arange(lo, lo + len(q)), counts)
-            pj = ids[np.fromiter((j for h in hits for j in h), np.int64, int(counts.sum()))]
-            keep = np.linalg.norm(qp[qi] - mid[pj], axis=1) <= qr[qi] + bound[pj]
-            out_q.append(qi[keep])
-            out_p.append(pj[keep])
+        for qids in qgroups:
+            for lo in range(0, len(qids), chunk):
+                qsel = qids[lo:lo + chunk]
+                qtree = cKDTree(qp[qsel])
+                pairs = qtree.sparse_distance_matrix(tree, float(qr[qsel].max()) + bmax, output_type="ndarray")
+                if not len(pairs):
+                    continue
+                qi = qsel[pairs["i"].astype(np.int64)]
+                pj = ids[pairs["j"].astype(np.int64)]
+                keep = pairs["v"] <= qr[qi] + bound[pj]
+                out_q.append(qi[keep])
+                out_p.append(pj[keep])
     if not out_q:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.concatenate(out_q), np.concatenate(out_p)
+    qi, pj = np.concatenate(out_q), np.concatenate(out_p)
+    order = np.lexsort((pj, qi))       # by query, then primitive
+    return qi[order], pj[order]
 
 
 def union_sdf(points, p0, p1, r0, r1, *, reach, exclude=None, chunk=200_000):

@@ -48,6 +48,7 @@ class SceneParams:
     push_steps : int           steps of the short push used for steps/s and the inside check
     push_speed_m_s : float
     render_size : (w, h)
+    sheath_length_mm : float or None  introducer sheath length (None: ``scenes.mjcf`` default)
     mjcf_part_elements : int or None  vessel elements per attached MJCF part (``scenes.mjcf``:
                                large vessels are written as ``parts/*.xml``; None: one piece)
     """
@@ -60,6 +61,7 @@ class SceneParams:
     push_speed_m_s: float = 0.02
     render_size: tuple = (1280, 960)
     mjcf_part_elements: int | None = PART_ELEMENTS
+    sheath_length_mm: float | None = None
 
 
 def scene_ends(graph, sections) -> dict:
@@ -214,7 +216,7 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     spec = build_mjcf_spec(lumen=lumen, walls=walls, surface_vertices=V, mesh_file="vessel_surface.obj",
                            ends=ends, inlet=inlet, wire=wp, options=params.options,
                            model_name=f"vascsim_{out.name.strip('.') or 'scene'}",
-                           part_elements=params.mjcf_part_elements)
+                           part_elements=params.mjcf_part_elements, sheath_length_mm=params.sheath_length_mm)
     secs["mjcf_spec"] = time.perf_counter() - t0
     if "mjcf" in formats or "png" in formats:
         t0 = time.perf_counter()

@@ -210,10 +210,11 @@ def _wall_groups(walls, *, max_angle_deg=20.0, max_segments=12):
 
 def _sheath_length(wire, inlet) -> float:
     """Default sheath length, mm: enough to hold the shaped tip straight and guide the wire into
-    the inlet (twice the tip plus ten inlet radii), not the whole proximal wire, whose contacts
-    with a long sheath would cost more than the vessel's."""
+    the inlet (1.5 tips plus four inlet radii), not the whole proximal wire: every wire segment
+    inside the sheath is tested against its capsules each step (a 113 mm sheath in the vmtk
+    aorta cost ~12 % of the step time against 80 mm, with the same contacts)."""
     tip = wire.tip_length_mm if wire is not None else 0.0
-    L = 2.0 * tip + 10.0 * inlet.radius
+    L = 1.5 * tip + 4.0 * inlet.radius
     return float(min(L, wire.length_mm - wire.insert_mm)) if wire is not None else L
 
 
@@ -452,8 +453,11 @@ PART_DIR = "parts"
 
 
 def _fingerprint(spec) -> tuple:
-    return (len(spec.bodies), len(spec.geoms), len(spec.sites), len(spec.joints), len(spec.actuators),
-            len(spec.frames), len(spec.materials), len(spec.meshes), len(spec.cameras))
+    """Cheap counts that change when a spec is edited at its top level (world children, actuators,
+    assets); ``spec.geoms`` and the like would wrap every element (~20 s for a whole brain)."""
+    w = spec.worldbody
+    return (len(w.bodies), len(w.geoms), len(w.sites), len(w.frames), len(w.cameras), len(spec.actuators),
+            len(spec.materials), len(spec.meshes), len(spec.sensors), len(spec.tendons), len(spec.equalities))
 
 
 def _split_xml(spec):
@@ -508,6 +512,10 @@ def _add_overview_camera(spec, V, fovy_deg=45.0, aspect=4 / 3):
 def write_mjcf(spec, out_dir, *, surface_vertices=None, surface_faces=None,
                mesh_name: str = "vessel_surface.obj", xml_name: str = "scene.xml"):
     """Write ``scene.xml`` and ``assets/<mesh_name>`` (vertices in metres) into ``out_dir``.
+
+    A vessel that :func:`build_mjcf_spec` built in parts is written as ``scene.xml`` plus
+    ``parts/vessel_part<k>.xml`` (the split recorded when it was built); if the spec was edited at
+    its top level since (world children, actuators, assets), it is written as one flat XML.
 
     Returns ``(xml path, compiled model)``.
     """

@@ -70,11 +70,16 @@ class ProxyParams:
         square of the geom count). None: one ring per lumen segment.
     wall_radius_frac : float
         Wall capsule radius ``w`` as a fraction of the smaller lumen radius of its segment.
+        Fatter capsules need fewer per ring for the same envelope (11 instead of 14 at 1.0
+        against 0.5) and have fewer seams, where a wire touches two capsules at once (the vmtk
+        aorta at 1.0: 26 % fewer wall capsules, ~30 % fewer contacts, ~12 % faster steps), but
+        at 1.0 the BraVa whole brain's junctions open a 0.99 mm gap (> the 0.356 mm wire), so
+        0.5 stays the default.
     wall_radius_min_mm : float
         Lower bound on ``w``.
     envelope_frac : float
         Largest inner-envelope error of a ring, as a fraction of the lumen radius; sets the ring
-        count (0.1 with ``wall_radius_frac`` 0.5 gives 14 capsules per ring).
+        count (0.1 gives 11 capsules per ring with ``wall_radius_frac`` 1.0, 14 with 0.5).
     ring_min, ring_max : int
         Bounds on the ring count.
     dome_segments : int
@@ -892,11 +897,24 @@ def lumen_deviation(lumen: LumenProxies, vertices, faces, *, open_ends=None, sam
     V = np.asarray(vertices, float)
     F = np.asarray(faces, np.int64)
     def beyond(X, ends):
+        """Points in an end's cap region: -r < d < 2r along the normal, radial < 1.5 r, hence
+        within 2.5 r of the end point (a k-d tree finds those; one pass per end over all points
+        took most of the time on a whole brain's hundreds of ends)."""
+        from scipy.spatial import cKDTree
+
         out = np.zeros(len(X), bool)
+        if not ends or not len(X):
+            return out
+        tree = cKDTree(X)
         for p, n, r in ends:
-            d = (X - np.asarray(p)) @ np.asarray(n)
-            radial = np.linalg.norm((X - np.asarray(p)) - d[:, None] * np.asarray(n), axis=1)
-            out |= (d > -r) & (d < 2.0 * r) & (radial < 1.5 * r)
+            p, n = np.asarray(p, float), np.asarray(n, float)
+            idx = np.asarray(tree.query_ball_point(p, 2.5 * r * (1 + 1e-9)), np.int64)
+            if not len(idx):
+                continue
+            Y = X[idx] - p
+            d = Y @ n
+            radial = np.linalg.norm(Y - d[:, None] * n, axis=1)
+            out[idx[(d > -r) & (d < 2.0 * r) & (radial < 1.5 * r)]] = True
         return out
 
     ends = [(p, n, r) for p, n, r in (open_ends or [])]

@@ -142,7 +142,9 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
     UsdGeom.Scope.Define(stage, "/World/Looks")
     mat = UsdShade.Material.Define(stage, "/World/Looks/WallPhysics")
     pm = UsdPhysics.MaterialAPI.Apply(mat.GetPrim())
-    fr = float(options.wall_friction if options is not None else 0.05)
+    # as in the MJCF (scenes.mjcf): the larger of the walls' and the wire's coefficients
+    fr = max(float(options.wall_friction if options is not None else 0.05),
+             float(wire.friction) if wire is not None else 0.0)
     pm.CreateStaticFrictionAttr(fr)
     pm.CreateDynamicFrictionAttr(fr)
     pm.CreateRestitutionAttr(0.0)

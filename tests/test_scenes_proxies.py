@@ -152,13 +152,14 @@ def test_walls_leave_branch_entrances_open_and_seal_junctions(make):
 
 
 def test_junction_gap_detects_a_missing_dome():
-    """The sampled gap measure is not vacuous: without domes the Y's junction leaks."""
+    """The sampled gap measure is not vacuous: without domes the Y's junction leaks (with wall
+    capsules of half the lumen radius; fatter ones, the default, close this Y even without)."""
     from scenes.proxies import WallProxies, _junction_gaps
 
     g = y_bifurcation()
     sec = centerline_sections(g)
     lp = lumen_proxies(sec)
-    wp = wall_proxies(sec, g, lp, thinnest_instrument_mm=INSTR)
+    wp = wall_proxies(sec, g, lp, thinnest_instrument_mm=INSTR, params=ProxyParams(wall_radius_frac=0.5))
     keep = wp.kind == 0
     bare = WallProxies(*(getattr(wp, k)[keep] for k in ("p0", "p1", "radius", "branch", "segment", "ring", "piece",
                                                         "kind", "level")), wp.ring_count, {})

@@ -16,7 +16,8 @@ Measured, interleaved (ours, CathSim, ours, ...) so machine load hits both alike
 
 CathSim's wire goes where CathSim's own guidewire starts (origin, along +y, tip 15 mm in).
 
-    python tools/bench_scene.py [--steps 3000] [--repeats 3] [--wire 0.035] [--levers] [--json out.json]
+    python tools/bench_scene.py [--steps 3000] [--repeats 3] [--wire 0.035] [--levers [--lever-steps 2000]
+                                [--lever-repeats 2]] [--json out.json]
 """
 
 from __future__ import annotations
@@ -191,6 +192,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--wire", default="0.035")
     ap.add_argument("--levers", action="store_true", help="also measure every option in LEVERS on both scenes")
+    ap.add_argument("--lever-steps", type=int, default=2000)
+    ap.add_argument("--lever-repeats", type=int, default=2)
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     a = ap.parse_args(argv)
     if not (DATA / "cathsim-low-tort" / "low_tort.xml").is_file():
@@ -220,9 +223,11 @@ def main(argv=None) -> int:
             for r in rows.values():
                 r["compile"].append(compile_seconds(r["xml"]))
                 r["runs"].append(push_rate(r["xml"], a.steps))
-        lever_rows = levers(rows, a.steps, a.repeats) if a.levers else None
+        lever_rows = levers(rows, a.lever_steps, a.lever_repeats) if a.levers else None
     res = {"wire": wire.name, "segments": wire.segments, "options": asdict(options), "steps": a.steps,
            "repeats": a.repeats, "our_scene_build_seconds": round(build_s, 3)}
+    if a.levers:
+        res["lever_steps"], res["lever_repeats"] = a.lever_steps, a.lever_repeats
     for k, r in rows.items():
         runs = r["runs"]
         res[k] = {"ngeom": int(r["ngeom"]), "nv": int(r["nv"]), "compile_s_best": round(min(r["compile"]), 4),
