@@ -128,14 +128,21 @@ def bbox_points(v, n, rng):
 
 def _best_time(fn, repeat, setup=None):
     """Best of ``repeat`` runs (this machine is shared: the minimum is the least disturbed)."""
-    ts = []
+    global LAST_CPU_S
+    ts, cs = [], []
     for _ in range(repeat):
         if setup is not None:
             setup()
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    LAST_CPU_S = float(cs[int(np.argmin(ts))])
     return float(np.min(ts))
+
+
+LAST_CPU_S = None  # process CPU seconds of the best run of the last _best_time
 
 
 def device_bandwidth(wp, device):
@@ -175,6 +182,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sort", action="store_true", help="also time spatially sorted (Morton) near points")
     ap.add_argument("--also-unordered", action="store_true",
                     help="also time the cold query with VesselQuery(reorder=False) (no internal Morton order)")
+    ap.add_argument("--bvh", action="store_true",
+                    help="also time the cold query on the BVH path alone (VesselQuery band=False)")
+    ap.add_argument("--no-band", action="store_true", help="BVH path only (VesselQuery(band=False))")
     args = ap.parse_args(argv)
 
     import warp as wp
@@ -199,10 +209,16 @@ def main(argv=None) -> int:
     for ds in args.datasets:
         d, note = scenes[ds]
         t0 = time.perf_counter()
-        q = VesselQuery.from_scene(d, device=str(dev))
+        q = VesselQuery.from_scene(d, device=str(dev), band=not args.no_band)
+        build = {}
         for g in args.geometries:
+            tg = time.perf_counter()
             q.prepare(g)
+            build[g] = time.perf_counter() - tg
         build_s = time.perf_counter() - t0
+        env.setdefault("build", {})[ds] = dict(seconds=build, report={k: v for k, v in q.report.items()
+                                                                     if k.startswith("band_") or k in (
+                                                                         "capsule_primitives", "mesh_faces")})
         v, f, _ = q._surface
         if q.report.get("mesh_flipped"):
             f = f[:, [0, 2, 1]]
@@ -248,6 +264,7 @@ def main(argv=None) -> int:
 
                         cold()  # warm-up (module load)
                         t_cold = _best_time(cold, args.repeat)
+                        cpu_cold = LAST_CPU_S
                         st = out.status.numpy()
                         q.query_into(pts0, out=state, geometry=g)  # answers at the previous step
 
@@ -261,17 +278,31 @@ def main(argv=None) -> int:
                             wp.synchronize_device(dev)
 
                         t_warm = _best_time(warm, args.repeat, setup=restore)
+                        cpu_warm = LAST_CPU_S
                         modes = [("cold", t_cold, BYTES_COLD), ("warm", t_warm, BYTES_WARM)]
                         if args.also_unordered:
                             q.reorder = False
                             cold()
                             modes.append(("cold_unordered", _best_time(cold, args.repeat), BYTES_COLD))
                             q.reorder = True
+                        if args.bvh and q.band:
+                            q.band = False
+                            cold()
+                            modes.append(("cold_bvh", _best_time(cold, args.repeat), BYTES_COLD))
+                            q.band = True
+                        pend = out._pend_count
+                        fallback = None
+                        if q.band and pend is not None:
+                            q.query_into(pts1, out=out, geometry=g)
+                            fallback = float(pend.numpy().sum()) / n
+                        cpus = dict(cold=cpu_cold, warm=cpu_warm)
                         for mode, t, nbytes in modes:
                             c = dict(name=f"{ds}-{kind}{suffix}-{g}-{mode}-{n}", dataset=ds, kind=kind + suffix,
                                      points=n, geometry=g, mode=mode, device=str(dev), seconds=t,
-                                     vascsim_qps=n / t, exact_fraction=float(np.mean(st == 1)),
-                                     bound_fraction=float(np.mean(st == 2)), **peers)
+                                     vascsim_qps=n / t, cpu_seconds=cpus.get(mode), loadavg=os.getloadavg()[0],
+                                     exact_fraction=float(np.mean(st == 1)),
+                                     bound_fraction=float(np.mean(st == 2)), band=bool(q.band and mode != "cold_bvh"),
+                                     bvh_fallback_fraction=fallback if mode != "cold_bvh" else None, **peers)
                             for pk in ("igl_qps", "igl_signed_qps", "trimesh_qps"):
                                 if pk in peers:
                                     c["vs_" + pk[:-4]] = c["vascsim_qps"] / peers[pk]
@@ -280,6 +311,9 @@ def main(argv=None) -> int:
                                 c["bandwidth_fraction"] = c["vascsim_qps"] / c["bandwidth_bound_qps"]
                             cases.append(c)
                             print(_row(c), flush=True)
+                        # written as it goes, so that a run cut short keeps what it measured
+                        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+                        Path(args.json).write_text(json.dumps({"cases": cases, "env": env}, indent=1))
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"cases": cases, "env": env}, indent=1))
     print()

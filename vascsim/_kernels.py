@@ -346,6 +346,9 @@ def capsule_query_kernel(
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
     use_order: int,
+    # In: when use_active, only the first active[0] entries of ``order`` are visited (the rest return)
+    active: wp.array(dtype=wp.int32),
+    use_active: int,
     in_scale: float,
     in_shift: wp.vec3,
     out_scale: float,
@@ -364,6 +367,9 @@ def capsule_query_kernel(
     status: wp.array(dtype=wp.int32),
 ):
     tid = wp.tid()
+    if use_active != 0:
+        if tid >= active[0]:
+            return
     if use_order != 0:
         tid = order[tid]
     p_in = points[tid]
@@ -683,6 +689,9 @@ def mesh_query_kernel(
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
     use_order: int,
+    # In: when use_active, only the first active[0] entries of ``order`` are visited (the rest return)
+    active: wp.array(dtype=wp.int32),
+    use_active: int,
     in_scale: float,
     in_shift: wp.vec3,
     out_scale: float,
@@ -702,6 +711,9 @@ def mesh_query_kernel(
     status: wp.array(dtype=wp.int32),
 ):
     tid = wp.tid()
+    if use_active != 0:
+        if tid >= active[0]:
+            return
     if use_order != 0:
         tid = order[tid]
     p_in = points[tid]
@@ -813,3 +825,464 @@ def morton_kernel(
             code = code | (((ix >> b) & 1) << (3 * b)) | (((iy >> b) & 1) << (3 * b + 1)) | (((iz >> b) & 1) << (3 * b + 2))
     keys[tid] = code
     values[tid] = tid
+
+
+# ----------------------------------------------------------------------------- narrow band
+# A sparse grid of cells of side ``h`` over a band around the wall (vascsim._query_band builds it):
+# blocks of 8^3 cells, ``block_table[(bz * by + by) * bx + bx]`` = brick number or -1, and
+# ``cell_range[brick * 512 + (lz * 8 + ly) * 8 + lx] = (start, count)`` into the candidate arrays,
+# sorted by ``cand_key`` ascending (the candidate's distance from the cell centre; capsules: its
+# signed distance f_k(centre), mesh: the triangle's distance). Distances are 1-Lipschitz, so a
+# candidate k whose key exceeds the best value found plus |p - centre| cannot win at p. Lists
+# are truncated to their smallest keys; ``cell_rest`` holds the smallest key left out (+inf:
+# none), which certifies an answer found without reaching the end of the list.
+BAND_B = wp.constant(8)
+
+
+@wp.func
+def band_lookup(p: wp.vec3, band_lo: wp.vec3, band_h: float, band_bdims: wp.vec3i,
+                block_table: wp.array(dtype=wp.int32), cell_range: wp.array(dtype=wp.vec2i)):
+    """(start, count, centre, slot) of the band cell holding ``p``; count 0 outside the band."""
+    q = (p - band_lo) / band_h
+    start = int(0)
+    count = int(0)
+    slot = int(-1)
+    centre = wp.vec3(0.0)
+    nx = float(band_bdims[0] * BAND_B)
+    ny = float(band_bdims[1] * BAND_B)
+    nz = float(band_bdims[2] * BAND_B)
+    if q[0] >= 0.0 and q[1] >= 0.0 and q[2] >= 0.0 and q[0] < nx and q[1] < ny and q[2] < nz:
+        ix = int(q[0])
+        iy = int(q[1])
+        iz = int(q[2])
+        b = block_table[((iz >> 3) * band_bdims[1] + (iy >> 3)) * band_bdims[0] + (ix >> 3)]
+        if b >= 0:
+            slot = b * 512 + ((iz & 7) * 8 + (iy & 7)) * 8 + (ix & 7)
+            e = cell_range[slot]
+            start = e[0]
+            count = e[1]
+            centre = band_lo + band_h * wp.vec3(float(ix) + 0.5, float(iy) + 0.5, float(iz) + 0.5)
+    return start, count, centre, slot
+
+
+@wp.func
+def tri_closest(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Closest point of triangle ``abc`` to ``p`` and its barycentric weights (of a, b, c);
+    region tests on the Voronoi regions of the vertices, edges and face (degenerate faces: the
+    nearest of the three edges)."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    vc = d1 * d4 - d3 * d2
+    vb = d5 * d2 - d1 * d6
+    va = d3 * d6 - d5 * d4
+    w = wp.vec3(0.0)
+    if d1 <= 0.0 and d2 <= 0.0:
+        w = wp.vec3(1.0, 0.0, 0.0)
+    elif d3 >= 0.0 and d4 <= d3:
+        w = wp.vec3(0.0, 1.0, 0.0)
+    elif d6 >= 0.0 and d5 <= d6:
+        w = wp.vec3(0.0, 0.0, 1.0)
+    elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        w = wp.vec3(1.0 - t, t, 0.0)
+    elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        w = wp.vec3(1.0 - t, 0.0, t)
+    elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        w = wp.vec3(0.0, 1.0 - t, t)
+    else:
+        s = va + vb + vc
+        if s > 0.0:
+            v = vb / s
+            u = vc / s
+            w = wp.vec3(1.0 - v - u, v, u)
+        else:
+            # degenerate (collinear) face: nearest point of the three edges
+            best = float(wp.inf)
+            for k in range(3):
+                e0 = a
+                e1 = b
+                if k == 1:
+                    e0 = b
+                    e1 = c
+                elif k == 2:
+                    e0 = c
+                    e1 = a
+                ed = e1 - e0
+                l2 = wp.dot(ed, ed)
+                t = float(0.0)
+                if l2 > 0.0:
+                    t = wp.clamp(wp.dot(p - e0, ed) / l2, 0.0, 1.0)
+                dd = wp.length(p - (e0 + t * ed))
+                if dd < best:
+                    best = dd
+                    if k == 0:
+                        w = wp.vec3(1.0 - t, t, 0.0)
+                    elif k == 1:
+                        w = wp.vec3(0.0, 1.0 - t, t)
+                    else:
+                        w = wp.vec3(t, 0.0, 1.0 - t)
+    q = w[0] * a + w[1] * b + w[2] * c
+    return q, w
+
+
+@wp.kernel
+def capsule_band_kernel(
+    # In: geometry
+    prim_a: wp.array(dtype=wp.vec4),
+    prim_b: wp.array(dtype=wp.vec4),
+    prim_c: wp.array(dtype=wp.vec4),
+    prim_p0: wp.array(dtype=wp.vec3),
+    prim_w: wp.array(dtype=wp.vec3),
+    prim_s: wp.array(dtype=wp.vec2),
+    prim_branch: wp.array(dtype=wp.int32),
+    prim_segment: wp.array(dtype=wp.int32),
+    # In: band
+    band_lo: wp.vec3,
+    band_h: float,
+    band_bdims: wp.vec3i,
+    block_table: wp.array(dtype=wp.int32),
+    cell_range: wp.array(dtype=wp.vec2i),
+    cell_rest: wp.array(dtype=wp.float32),
+    cand_idx: wp.array(dtype=wp.int32),
+    cand_key: wp.array(dtype=wp.float32),
+    # In: points (thread i answers point order[base + i] when use_order, else base + i) and frame
+    points: wp.array(dtype=wp.vec3),
+    order: wp.array(dtype=wp.int32),
+    use_order: int,
+    base: int,
+    in_scale: float,
+    in_shift: wp.vec3,
+    out_scale: float,
+    out_shift: wp.vec3,
+    tol: float,
+    # Out (written only for the points answered here)
+    distance: wp.array(dtype=wp.float32),
+    closest: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    branch: wp.array(dtype=wp.int32),
+    segment: wp.array(dtype=wp.int32),
+    primitive: wp.array(dtype=wp.int32),
+    arclength: wp.array(dtype=wp.float32),
+    status: wp.array(dtype=wp.int32),
+    # Out: points left to the BVH kernel, appended at pend_list[pend_base + atomic_add(pend_count[chunk])]
+    pend_list: wp.array(dtype=wp.int32),
+    pend_base: int,
+    pend_count: wp.array(dtype=wp.int32),
+    chunk: int,
+):
+    """Capsule union through the band's candidate lists. Answers a point when it lies in a band
+    cell and either outside the union (nearest primitive, exact) or inside with the deepest
+    primitive's wall point uncovered (exact); the rest (inside on a crease, off the band, NaN,
+    far) are appended to ``pend_list`` for :func:`capsule_query_kernel`. The list of a cell
+    with centre c holds every k with f_k(c) <= |d(c)| + 2 * half-diagonal, a superset of the
+    primitives that can be nearest, or cover the nearest wall point, of any point of the cell."""
+    i = wp.tid() + base
+    tid = i
+    if use_order != 0:
+        tid = order[i]
+    p_in = points[tid]
+    p = p_in * in_scale - in_shift
+    start = int(0)
+    count = int(0)
+    slot = int(-1)
+    centre = wp.vec3(0.0)
+    if is_finite3(p_in):
+        start, count, centre, slot = band_lookup(p, band_lo, band_h, band_bdims, block_table, cell_range)
+    done = bool(False)
+    fmin = float(wp.inf)
+    jmin = int(-1)
+    nmin = wp.vec3(0.0)
+    qs = wp.vec3(0.0)
+    if count > 0:
+        r = wp.length(p - centre)
+        slack = r + 4.0 * tol
+        cut = bool(False)
+        for m in range(start, start + count):
+            if cand_key[m] - slack > fmin:
+                cut = True
+                break
+            j = cand_idx[m]
+            f, n = rc_eval(p, prim_a[j], prim_b[j], prim_c[j])
+            if f < fmin or (f == fmin and j < jmin):
+                fmin = f
+                jmin = j
+                nmin = n
+        rest = float(wp.inf)
+        if not cut:
+            rest = cell_rest[slot]
+        qs = p - fmin * nmin
+        if cut or rest - slack > fmin:
+            if fmin >= 0.0:
+                done = True
+            else:
+                # covered: some other primitive holds qs deeper than tol (f_k(qs) >= key_k - |qs - c|)
+                rq = wp.length(qs - centre) + 4.0 * tol
+                cov = bool(False)
+                cut2 = bool(False)
+                for m in range(start, start + count):
+                    if cand_key[m] - rq > -tol:
+                        cut2 = True
+                        break
+                    k = cand_idx[m]
+                    if k != jmin:
+                        if rc_sdf(qs, k, prim_a, prim_b, prim_c) < -tol:
+                            cov = True
+                            break
+                if not cov and not cut2:
+                    cov = cell_rest[slot] - rq <= -tol  # a left-out primitive might cover qs
+                done = not cov
+    if done:
+        distance[tid] = fmin * out_scale
+        closest[tid] = (qs + out_shift) * out_scale
+        normal[tid] = nmin
+        primitive[tid] = jmin
+        status[tid] = STATUS_EXACT
+        branch[tid] = prim_branch[jmin]
+        segment[tid] = prim_segment[jmin]
+        t = wp.clamp(wp.dot(qs - prim_p0[jmin], prim_w[jmin]), 0.0, 1.0)
+        s01 = prim_s[jmin]
+        arclength[tid] = (s01[0] + t * (s01[1] - s01[0])) * out_scale
+    else:
+        slot = wp.atomic_add(pend_count, chunk, 1)
+        pend_list[pend_base + slot] = tid
+
+
+@wp.kernel
+def mesh_band_kernel(
+    # In: geometry (per face: its three vertices, local frame; the pseudo-normals of mesh_closest)
+    tri_a: wp.array(dtype=wp.vec3),
+    tri_b: wp.array(dtype=wp.vec3),
+    tri_c: wp.array(dtype=wp.vec3),
+    mesh_indices: wp.array(dtype=wp.int32),
+    vert_normal: wp.array(dtype=wp.vec3),
+    edge_normal: wp.array(dtype=wp.vec3),
+    face_branch: wp.array(dtype=wp.int32),
+    face_prim: wp.array(dtype=wp.int32),
+    prim_p0: wp.array(dtype=wp.vec3),
+    prim_w: wp.array(dtype=wp.vec3),
+    prim_s: wp.array(dtype=wp.vec2),
+    prim_segment: wp.array(dtype=wp.int32),
+    # In: band
+    band_lo: wp.vec3,
+    band_h: float,
+    band_bdims: wp.vec3i,
+    block_table: wp.array(dtype=wp.int32),
+    cell_range: wp.array(dtype=wp.vec2i),
+    cell_rest: wp.array(dtype=wp.float32),
+    cand_idx: wp.array(dtype=wp.int32),
+    cand_key: wp.array(dtype=wp.float32),
+    # In: points and frame (as capsule_band_kernel)
+    points: wp.array(dtype=wp.vec3),
+    order: wp.array(dtype=wp.int32),
+    use_order: int,
+    base: int,
+    in_scale: float,
+    in_shift: wp.vec3,
+    out_scale: float,
+    out_shift: wp.vec3,
+    tol: float,
+    # Out
+    distance: wp.array(dtype=wp.float32),
+    closest: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    branch: wp.array(dtype=wp.int32),
+    segment: wp.array(dtype=wp.int32),
+    face: wp.array(dtype=wp.int32),
+    arclength: wp.array(dtype=wp.float32),
+    status: wp.array(dtype=wp.int32),
+    # Out: points left to mesh_query_kernel
+    pend_list: wp.array(dtype=wp.int32),
+    pend_base: int,
+    pend_count: wp.array(dtype=wp.int32),
+    chunk: int,
+):
+    """Closest face through the band's candidate lists (every face within |d(c)| + 2 *
+    half-diagonal of the cell centre c, a superset of the nearest faces of the cell's points);
+    ties go to the lower face index. Sign from the angle-weighted pseudo-normal of the closest
+    feature, as :func:`mesh_closest`. Points off the band, NaN or far go to ``pend_list``."""
+    i = wp.tid() + base
+    tid = i
+    if use_order != 0:
+        tid = order[i]
+    p_in = points[tid]
+    p = p_in * in_scale - in_shift
+    start = int(0)
+    count = int(0)
+    slot = int(-1)
+    centre = wp.vec3(0.0)
+    if is_finite3(p_in):
+        start, count, centre, slot = band_lookup(p, band_lo, band_h, band_bdims, block_table, cell_range)
+    if count == 0:
+        slot = wp.atomic_add(pend_count, chunk, 1)
+        pend_list[pend_base + slot] = tid
+        return
+    slack = wp.length(p - centre) + 4.0 * tol
+    best = float(wp.inf)
+    bf = int(-1)
+    bq = wp.vec3(0.0)
+    bw = wp.vec3(0.0)
+    cut = bool(False)
+    for m in range(start, start + count):
+        if cand_key[m] - slack > best:
+            cut = True
+            break
+        fi = cand_idx[m]
+        qq, ww = tri_closest(p, tri_a[fi], tri_b[fi], tri_c[fi])
+        dd = wp.length(p - qq)
+        if dd < best or (dd == best and fi < bf):
+            best = dd
+            bf = fi
+            bq = qq
+            bw = ww
+    if not cut:
+        if cell_rest[slot] - slack <= best:  # a face left out of the list might be nearer
+            slot2 = wp.atomic_add(pend_count, chunk, 1)
+            pend_list[pend_base + slot2] = tid
+            return
+    a = tri_a[bf]
+    fn = wp.normalize(wp.cross(tri_b[bf] - a, tri_c[bf] - a))
+    nrm = fn
+    eps = float(1.0e-4)
+    for k in range(3):
+        if bw[k] >= 1.0 - eps:
+            nrm = vert_normal[mesh_indices[3 * bf + k]]
+    if bw[0] < 1.0 - eps and bw[1] < 1.0 - eps and bw[2] < 1.0 - eps:
+        for k in range(3):
+            if bw[k] <= eps:
+                nrm = edge_normal[3 * bf + k]
+    dv = p - bq
+    sign = float(1.0)
+    if wp.dot(dv, nrm) < 0.0:
+        sign = -1.0
+    d = best * sign
+    n = fn
+    if best > tol:
+        n = dv / d
+    distance[tid] = d * out_scale
+    closest[tid] = (bq + out_shift) * out_scale
+    normal[tid] = n
+    face[tid] = bf
+    status[tid] = STATUS_EXACT
+    branch[tid] = face_branch[bf]
+    j = face_prim[bf]
+    if j >= 0:
+        segment[tid] = prim_segment[j]
+        t = wp.clamp(wp.dot(bq - prim_p0[j], prim_w[j]), 0.0, 1.0)
+        s01 = prim_s[j]
+        arclength[tid] = (s01[0] + t * (s01[1] - s01[0])) * out_scale
+    else:
+        segment[tid] = -1
+        arclength[tid] = wp.nan
+
+
+@wp.func
+def topk_insert(cand_idx: wp.array(dtype=wp.int32), cand_key: wp.array(dtype=wp.float32), s: int, n: int,
+                kmax: int, k: int, key: float):
+    """Insert (key, k) into the sorted entries s..s+n-1 (n <= kmax, ordered by (key, index)),
+    keeping the kmax smallest; returns (new n, the key dropped or +inf)."""
+    dropped = float(wp.inf)
+    m = n
+    insert = bool(True)
+    if n == kmax:
+        kl = cand_key[s + kmax - 1]
+        il = cand_idx[s + kmax - 1]
+        if key > kl or (key == kl and k > il):
+            insert = False
+            dropped = key
+        else:
+            dropped = kl
+            m = kmax - 1
+    else:
+        n = n + 1
+    if insert:
+        while m > 0:
+            kb = cand_key[s + m - 1]
+            ib = cand_idx[s + m - 1]
+            if kb > key or (kb == key and ib > k):
+                cand_key[s + m] = kb
+                cand_idx[s + m] = ib
+                m -= 1
+            else:
+                break
+        cand_key[s + m] = key
+        cand_idx[s + m] = k
+    return n, dropped
+
+
+@wp.kernel
+def band_capsule_lists_kernel(
+    # In
+    bvh_id: wp.uint64,
+    prim_a: wp.array(dtype=wp.vec4),
+    prim_b: wp.array(dtype=wp.vec4),
+    prim_c: wp.array(dtype=wp.vec4),
+    centres: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=wp.float32),
+    kmax: int,
+    # Out: per cell i, the kmax primitives with the smallest f_k(centre) <= radius, sorted, at
+    # i * kmax; their number; the smallest key left out (+inf: none)
+    counts: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=wp.float32),
+    cand_idx: wp.array(dtype=wp.int32),
+    cand_key: wp.array(dtype=wp.float32),
+):
+    i = wp.tid()
+    c = centres[i]
+    rr = radius[i]
+    q = wp.bvh_query_aabb(bvh_id, c - wp.vec3(rr), c + wp.vec3(rr))
+    k = int(0)
+    n = int(0)
+    s = i * kmax
+    lost = float(wp.inf)
+    while wp.bvh_query_next(q, k):
+        f = rc_sdf(c, k, prim_a, prim_b, prim_c)
+        if f <= rr:
+            n, dr = topk_insert(cand_idx, cand_key, s, n, kmax, k, f)
+            lost = wp.min(lost, dr)
+    counts[i] = n
+    rest[i] = lost
+
+
+@wp.kernel
+def band_mesh_lists_kernel(
+    # In
+    mesh_id: wp.uint64,
+    tri_a: wp.array(dtype=wp.vec3),
+    tri_b: wp.array(dtype=wp.vec3),
+    tri_c: wp.array(dtype=wp.vec3),
+    centres: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=wp.float32),
+    kmax: int,
+    # Out: as band_capsule_lists_kernel, faces by their distance to the centre
+    counts: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=wp.float32),
+    cand_idx: wp.array(dtype=wp.int32),
+    cand_key: wp.array(dtype=wp.float32),
+):
+    i = wp.tid()
+    c = centres[i]
+    rr = radius[i]
+    q = wp.mesh_query_aabb(mesh_id, c - wp.vec3(rr), c + wp.vec3(rr))
+    fi = int(0)
+    n = int(0)
+    s = i * kmax
+    lost = float(wp.inf)
+    while wp.mesh_query_aabb_next(q, fi):
+        qq, ww = tri_closest(c, tri_a[fi], tri_b[fi], tri_c[fi])
+        dd = wp.length(c - qq)
+        if dd <= rr:
+            n, dr = topk_insert(cand_idx, cand_key, s, n, kmax, fi, dd)
+            lost = wp.min(lost, dr)
+    counts[i] = n
+    rest[i] = lost

@@ -46,6 +46,14 @@ geometries of the same vessel:
     ``surface_face_branch``; ``segment``/``arclength`` come from the lumen segment of
     that branch nearest to the face (``-1``/NaN without lumen arrays).
 
+Narrow band (``band=True``, the default): for batches of ``band_min_points`` points or more,
+points within ``band_mm`` of the wall are answered through per-cell candidate lists
+(:mod:`vascsim._query_band`: a cell lookup and a few candidates, sorted so the loop stops
+early) instead of a BVH traversal; the others (off the band, inside on a crease, a cell whose
+truncated list cannot certify the answer) go on to the BVH kernel in a second launch over the
+points left. Exact by construction, the same semantics as above; ``band=False`` forces the
+BVH path everywhere.
+
 Results: ``distance`` (signed, negative inside the lumen), ``closest`` (wall point),
 ``normal`` (outward wall normal, unit), ``branch``, ``segment`` (``lumen_branch`` and
 ``lumen_segment`` of the answering primitive), ``arclength`` (along the branch),
@@ -177,6 +185,17 @@ class QueryBuffers:
         self.status = wp.zeros(n, dtype=wp.int32, device=device)
         self._sort_keys = None
         self._sort_vals = None
+        self._pend_list = None
+        self._pend_count = None
+
+    def _pend_scratch(self, chunks: int):
+        """Points left to the BVH kernel by the band kernel (n int32) and per-chunk counts."""
+        wp = _wp()
+        if self._pend_list is None:
+            self._pend_list = wp.zeros(max(self.n, 1), dtype=wp.int32, device=self.device)
+        if self._pend_count is None or len(self._pend_count) < chunks:
+            self._pend_count = wp.zeros(chunks, dtype=wp.int32, device=self.device)
+        return self._pend_list, self._pend_count
 
     def _sort_scratch(self):
         """Morton keys and point order (2n int32 each, made on first use)."""
@@ -195,6 +214,7 @@ class QueryBuffers:
         v = object.__new__(QueryBuffers)
         v.n, v.device = hi - lo, self.device
         v._sort_keys = v._sort_vals = None
+        v._pend_list = v._pend_count = None
         for name in ("distance", "closest", "normal", "branch", "segment", "index", "arclength", "status"):
             setattr(v, name, getattr(self, name)[lo:hi])
         return v
@@ -377,12 +397,34 @@ class VesselQuery:
         Visit batches of 4096 points or more in Morton order of their position (a radix sort
         of 30-bit codes; results stay in input order): neighbouring threads then walk the same
         part of the BVH, which saves cache misses on the CPU and divergence on the GPU.
+    band : bool
+        Answer points near the wall through the narrow-band candidate lists of
+        :mod:`vascsim._query_band` (a cell lookup and a few candidates instead of a BVH
+        traversal; exact, the same answers as the BVH path up to float32 rounding and the
+        choice among equally near wall points). ``False`` forces the BVH path everywhere.
+        The band of a geometry is built by :meth:`prepare` or on the first batch that uses it.
+    band_cell_mm : float or None
+        Cell side of the band (default: ``min(0.25, median lumen radius / 2)`` mm for the
+        capsules, ``min(0.25, median edge)`` for the mesh; doubled by steps of 2^(1/3) while
+        the band would hold more than ``band_max_cells`` cells).
+    band_mm : float
+        Half-width of the band around the wall(s), mm (points further away take the BVH path).
+    band_max_list : int
+        Candidates kept per cell (the nearest to its centre); the smallest key left out
+        certifies an answer found within the list, else the point takes the BVH path.
+    band_min_points : int
+        Batches smaller than this take the BVH path (a single launch, for the guidewire
+        harness's few hundred points per step, which it can record and replay).
+    band_max_cells : int
+        Upper bound on the band's cells (memory: about 8 bytes a cell plus 8 a candidate).
     """
 
     def __init__(self, *, lumen: dict | None, surface: tuple | None, device: str = "cpu",
                  grid_cells: int = 1 << 19, sample_spacing_mm: float | None = None,
                  max_coord_mm: float = 1e6, cpu_threads: int | None = None,
-                 mesh_sign: str = "normal", bvh_leaf_size: int = 2, reorder: bool = True):
+                 mesh_sign: str = "normal", bvh_leaf_size: int = 2, reorder: bool = True,
+                 band: bool = True, band_cell_mm: float | None = None, band_mm: float = 0.5,
+                 band_max_list: int = 16, band_min_points: int = 4096, band_max_cells: int = 6_000_000):
         if lumen is None and surface is None:
             raise InputError("VesselQuery: neither lumen arrays nor a surface were given")
         if mesh_sign not in ("normal", "winding"):
@@ -403,6 +445,17 @@ class VesselQuery:
         self.mesh_sign = mesh_sign
         self.bvh_leaf_size = int(bvh_leaf_size)
         self.reorder = bool(reorder)
+        if band_cell_mm is not None and not (float(band_cell_mm) > 0):
+            raise InputError(f"band_cell_mm={band_cell_mm}: expected a positive length or None")
+        if not (float(band_mm) >= 0):
+            raise InputError(f"band_mm={band_mm}: expected a non-negative length")
+        self.band = bool(band)
+        self.band_cell_mm = None if band_cell_mm is None else float(band_cell_mm)
+        self.band_mm = float(band_mm)
+        self.band_max_list = int(band_max_list)
+        self.band_min_points = int(band_min_points)
+        self.band_max_cells = int(band_max_cells)
+        self._bands: dict = {}
         self.report: dict = {}
         self._lumen = self._check_lumen(lumen) if lumen is not None else None
         self._surface = self._check_surface(surface) if surface is not None else None
@@ -560,7 +613,61 @@ class VesselQuery:
                 self._caps = self._build_capsules()
             if geometry == "mesh" and self._mesh is None:
                 self._mesh = self._build_mesh()
+        if self.band:
+            self._band(geometry)
         return self
+
+    def _band(self, geometry):
+        """The narrow band of ``geometry`` (built on first use; see :mod:`vascsim._query_band`)."""
+        b = self._bands.get(geometry)
+        if b is not None:
+            return b
+        with self._lock:
+            if geometry in self._bands:
+                return self._bands[geometry]
+            from ._query_band import build_band
+
+            if geometry == "capsules" and self._caps is None:
+                self._caps = self._build_capsules()
+            if geometry == "mesh" and self._mesh is None:
+                self._mesh = self._build_mesh()
+            h = self.band_cell_mm
+            if h is None:
+                if geometry == "capsules":
+                    r_all = np.concatenate([self._lumen["lumen_r0"], self._lumen["lumen_r1"]])
+                    h = min(0.25, 0.5 * float(np.median(r_all)))
+                else:
+                    v, f, _ = self._surface
+                    e = np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1)
+                    h = min(0.25, float(np.median(e)))
+                h = max(h, 64.0 * self.tol_mm)
+                # memory: about area * (2 band + 2 h) / h^3 cells
+                area = self._wall_area()
+                while area * (2 * self.band_mm + 2 * h) / h ** 3 > self.band_max_cells:
+                    h *= 2.0 ** (1.0 / 3.0)
+            b = build_band(self, geometry, cell_mm=h, band_mm=self.band_mm, max_list=self.band_max_list)
+            self._bands[geometry] = b
+            self.report[f"band_{geometry}"] = b.stats
+        return b
+
+    def _wall_area(self) -> float:
+        if self._surface is not None:
+            v, f, _ = self._surface
+            t = v[f]
+            return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+        L = self._lumen
+        ln = np.linalg.norm(L["lumen_p1"] - L["lumen_p0"], axis=1)
+        return float(np.sum(np.pi * (L["lumen_r0"] + L["lumen_r1"]) * ln) + 4 * np.pi * np.max(L["lumen_r0"]) ** 2)
+
+    def _query_local(self, local, geometry, *, band: bool):
+        """Answers (local frame, mm) for ``local`` (m, 3) float64 local-frame points, NumPy out."""
+        wp = _wp()
+        n = len(local)
+        out = self.allocate(n)
+        if n:
+            pts = wp.array(np.asarray(local, np.float32), dtype=wp.vec3, device=self.device)
+            self._launch(pts, out, geometry, 1.0, np.zeros(3), 1.0, np.zeros(3), False, band=band)
+        return out.numpy(geometry=geometry)
 
     def _prim_arrays(self):
         """Packed round cones in the local frame (float64, host)."""
@@ -675,7 +782,11 @@ class VesselQuery:
         mesh = wp.Mesh(points=points, indices=indices, support_winding_number=(self.mesh_sign == "winding"))
         face_prim = self._face_primitives(vl, f, fb)
         vn, en = _pseudo_normals(vl, f)
+        tri = vl[f].astype(np.float32)
         m = dict(mesh=mesh, points=points, indices=indices,
+                 tri_a=wp.array(tri[:, 0], dtype=wp.vec3, device=dev),
+                 tri_b=wp.array(tri[:, 1], dtype=wp.vec3, device=dev),
+                 tri_c=wp.array(tri[:, 2], dtype=wp.vec3, device=dev),
                  vert_normal=wp.array(vn.astype(np.float32), dtype=wp.vec3, device=dev),
                  edge_normal=wp.array(en.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=dev),
                  face_branch=wp.array(fb.astype(np.int32), dtype=wp.int32, device=dev),
@@ -706,7 +817,7 @@ class VesselQuery:
         cen = vl[f].mean(axis=1)
         if self._caps is None:
             self._caps = self._build_capsules()
-        res = self.query(cen + o, geometry="capsules")
+        res = self._query_local(cen, "capsules", band=False)
         pb = L["lumen_branch"]
         ok = (res.index >= 0) & (fb >= 0)
         ok[ok] = pb[res.index[ok]] == fb[ok]
@@ -793,13 +904,23 @@ class VesselQuery:
             self._launch(points, out, geometry, k, self.origin_mm, 1.0 / k, self.origin_mm, bool(warm))
         return out
 
-    def _launch(self, pts, out: QueryBuffers, geometry, in_scale, in_shift, out_scale, out_shift, warm):
+    def _launch(self, pts, out: QueryBuffers, geometry, in_scale, in_shift, out_scale, out_shift, warm,
+                band=None):
         wp = _wp()
         from . import _kernels as K
 
-        self.prepare(geometry)
         n = out.n
         dev = self.device
+        use_band = self.band if band is None else bool(band)
+        use_band = use_band and n >= self.band_min_points
+        if use_band:
+            bnd = self._band(geometry)
+        elif geometry == "capsules" and self._caps is None or geometry == "mesh" and self._mesh is None:
+            with self._lock:
+                if geometry == "capsules" and self._caps is None:
+                    self._caps = self._build_capsules()
+                if geometry == "mesh" and self._mesh is None:
+                    self._mesh = self._build_mesh()
         threads = self.cpu_threads if dev.is_cpu else 1
         threads = max(1, min(threads, n // 4096 or 1))
         isf = wp.vec3(*np.asarray(in_shift, np.float32))
@@ -817,8 +938,14 @@ class VesselQuery:
             order = vals
         else:
             order = self._dummy_order()
+        dummy = self._dummy_order()
+        if use_band:
+            pend_list, pend_count = out._pend_scratch(threads)
+            pend_count.zero_()
 
         def views(lo, hi):
+            if use_band:  # the BVH kernel visits the points the band kernel left, listed in pend_list
+                return pts, out, pend_list[lo:hi]
             if use_order or (lo, hi) == (0, n):
                 return pts, out, order[lo:hi] if use_order else order
             return pts[lo:hi], out.slice(lo, hi), order
@@ -827,35 +954,61 @@ class VesselQuery:
             c = self._caps
             a, g = c.arrays, c.grid
 
-            def one(lo, hi):
+            def bvh(lo, hi, i):
                 p_, o, od = views(lo, hi)
+                act = pend_count[i:i + 1] if use_band else dummy
                 wp.launch(K.capsule_query_kernel, dim=hi - lo, device=dev, inputs=[
                     c.bvh.id, a["prim_a"], a["prim_b"], a["prim_c"], a["prim_sphere"], a["prim_p0"], a["prim_w"], a["prim_s"],
                     a["prim_branch"], a["prim_segment"], g["lo"], g["h"], g["dims"], g["seeds"], g["ub"],
-                    p_, od, int(use_order), float(in_scale), isf, float(out_scale), osf,
+                    p_, od, int(use_order or use_band), act, int(use_band), float(in_scale), isf, float(out_scale), osf,
                     int(warm), float(self.tol_mm), maxc,
                     o.distance, o.closest, o.normal, o.branch, o.segment, o.index, o.arclength, o.status])
+
+            def near(lo, hi, i):
+                wp.launch(K.capsule_band_kernel, dim=hi - lo, device=dev, inputs=[
+                    a["prim_a"], a["prim_b"], a["prim_c"], a["prim_p0"], a["prim_w"], a["prim_s"],
+                    a["prim_branch"], a["prim_segment"], *bnd.launch_args(wp),
+                    pts, order, int(use_order), int(lo), float(in_scale), isf, float(out_scale), osf,
+                    float(self.tol_mm),
+                    out.distance, out.closest, out.normal, out.branch, out.segment, out.index, out.arclength,
+                    out.status, pend_list, int(lo), pend_count, int(i)])
         else:
             m = self._mesh
 
-            def one(lo, hi):
+            def bvh(lo, hi, i):
                 p_, o, od = views(lo, hi)
+                act = pend_count[i:i + 1] if use_band else dummy
                 wp.launch(K.mesh_query_kernel, dim=hi - lo, device=dev, inputs=[
                     m["mesh"].id, m["indices"], m["vert_normal"], m["edge_normal"], m["face_branch"],
                     m["face_prim"], m["prim_p0"], m["prim_w"], m["prim_s"], m["prim_segment"],
-                    p_, od, int(use_order), float(in_scale), isf, float(out_scale), osf, int(warm),
-                    float(self.tol_mm), maxc, int(self.mesh_sign == "winding"),
+                    p_, od, int(use_order or use_band), act, int(use_band), float(in_scale), isf, float(out_scale),
+                    osf, int(warm), float(self.tol_mm), maxc, int(self.mesh_sign == "winding"),
                     o.distance, o.closest, o.normal, o.branch, o.segment, o.index, o.arclength, o.status])
 
+            def near(lo, hi, i):
+                wp.launch(K.mesh_band_kernel, dim=hi - lo, device=dev, inputs=[
+                    m["tri_a"], m["tri_b"], m["tri_c"], m["indices"], m["vert_normal"], m["edge_normal"],
+                    m["face_branch"], m["face_prim"], m["prim_p0"], m["prim_w"], m["prim_s"], m["prim_segment"],
+                    *bnd.launch_args(wp),
+                    pts, order, int(use_order), int(lo), float(in_scale), isf, float(out_scale), osf,
+                    float(self.tol_mm),
+                    out.distance, out.closest, out.normal, out.branch, out.segment, out.index, out.arclength,
+                    out.status, pend_list, int(lo), pend_count, int(i)])
+
+        def one(lo, hi, i):
+            if use_band:
+                near(lo, hi, i)
+            bvh(lo, hi, i)
+
         if threads == 1:
-            one(0, n)
+            one(0, n, 0)
             return
         wp.load_module(K, device=dev)  # compile/load once, before threads launch concurrently
         edges = np.linspace(0, n, threads + 1).astype(int)
-        ths = [threading.Thread(target=one, args=(edges[i], edges[i + 1])) for i in range(1, threads)]
+        ths = [threading.Thread(target=one, args=(edges[i], edges[i + 1], i)) for i in range(1, threads)]
         for t in ths:
             t.start()
-        one(edges[0], edges[1])
+        one(edges[0], edges[1], 0)
         for t in ths:
             t.join()
 
