@@ -123,6 +123,7 @@ def harness_case(scene, mode: str, steps: int, speed: float) -> dict:
             "points": s["points_per_query"], "steps": s["steps"], "stop_reason": s["stop_reason"],
             "progress_mm": s["progress_mm"], "max_penetration_mm": s["max_penetration_mm"],
             "p95_penetration_mm": s["p95_penetration_mm"], "time_per_step_us": s["time_per_step_us"],
+            "cpu_time_per_step_us": s.get("cpu_time_per_step_us"),
             "real_time_factor": s["real_time_factor"]}
 
 
@@ -255,7 +256,7 @@ def main(argv=None) -> int:
               f"{r['steps_per_second'] / cs:.2f} |")
     for k in ("ours query", "ours native"):
         t = best[k]["time_per_step_us"]
-        print(f"{k}: per step {t} us; stop {best[k]['stop_reason']} at {best[k]['progress_mm']:.1f} mm; "
+        print(f"{k}: per step {t} us wall, {best[k]['cpu_time_per_step_us']} us CPU; stop {best[k]['stop_reason']} at {best[k]['progress_mm']:.1f} mm; "
               f"penetration max {best[k]['max_penetration_mm']:.3f} mm p95 {best[k]['p95_penetration_mm']:.4f} mm")
     if "batch" in best:
         b = best["batch"]

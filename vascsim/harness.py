@@ -1234,21 +1234,25 @@ class ContactLog:
         self._n = 0
 
     def add(self, wc: WallContacts) -> None:
-        rec = wc.records()
-        k = len(rec["point"])
+        walled = wc.region != REGION_BEYOND_END
+        sel = np.flatnonzero(walled & ((wc.clearance_mm < wc.margin_mm) | (wc.native_count > 0)))   # wc.touching
+        k = len(sel)
         s = self._series
         s["step_record_offset"].append(self._n)
         s["step_time_s"].append(wc.time_s)
         s["step_tip_mm"].append(wc.position_mm[-1].copy())
         s["step_contacts"].append(k)
         s["step_native_contacts"].append(int(wc.native_count.sum()))
-        s["step_max_penetration_mm"].append(wc.max_penetration_mm)
-        walled = wc.walled
-        s["step_min_clearance_mm"].append(float(np.nanmin(wc.clearance_mm[walled])) if walled.any() else np.nan)
-        s["step_max_excursion_mm"].append(wc.max_excursion_mm)
+        s["step_max_penetration_mm"].append(float(wc.penetration_mm.max()) if len(wc) else 0.0)
+        if walled.any():
+            s["step_min_clearance_mm"].append(float(np.nanmin(wc.clearance_mm[walled])))
+            s["step_max_excursion_mm"].append(float(np.nanmax(wc.distance_mm[walled])))
+        else:
+            s["step_min_clearance_mm"].append(np.nan)
+            s["step_max_excursion_mm"].append(-np.inf)
         if k:
             for f in RECORD_FIELDS:
-                self._rec[f].append(rec[f])
+                self._rec[f].append(getattr(wc, f)[sel])
             self._rec_step.append(np.full(k, wc.step, np.int64))
             self._rec_time.append(np.full(k, wc.time_s))
         self._n += k
