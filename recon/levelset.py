@@ -230,13 +230,17 @@ def estimate_vessel_statistics(image: np.ndarray, *, tau: float = 0.2, max_fract
     m, sigma, threshold : float
         Intensity units of ``image``.
     """
-    a = _intensity_sample(image, sample)
-    _tb, t, sel = _otsu_chain(a, max_fraction)
+    return _vessel_statistics(_intensity_sample(image, sample), tau, max_fraction, upper_percentile)[:3]
+
+
+def _vessel_statistics(a: np.ndarray, tau: float, max_fraction: float = 0.15, upper_percentile: float = 99.5):
+    """:func:`estimate_vessel_statistics` on a sample; also returns the Otsu chain's ``t_below``."""
+    t_below, t, sel = _otsu_chain(a, max_fraction)
     u = float(np.percentile(sel, upper_percentile)) if sel.size else float(a.max())
     if not u > t:
         raise VolumeError("the volume has no bright structure to segment (intensity statistics are degenerate)")
     k = math.sqrt(math.log(1.0 / tau))
-    return 0.5 * (t + u), float((u - t) / (2.0 * k)), float(t)
+    return 0.5 * (t + u), float((u - t) / (2.0 * k)), float(t), float(t_below)
 
 
 def estimate_background(image: np.ndarray, *, threshold: float | None = None, below: float | None = None,
@@ -286,7 +290,7 @@ def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, backgrou
 
     A voxel qualifies when its intensity exceeds ``floor`` and the eigenvalues
     ``l1 <= l2 <= l3`` of the Hessian there (central differences in mm, so anisotropic
-    voxels are handled) describe a line: ``l2 < 0`` (a maximum across two directions)
+    voxels are handled) describe a line: a negative trace, ``l2 < 0`` (a maximum across two directions)
     and ``l3 > line_ratio * l2`` (the third curvature weaker: a line, not a blob), ``l2``
     sharp (``-l2 e^2 > min_sharpness (I - background)``, ``e`` the voxel's extent along
     the eigenvector, and the same for ``l1``: a blurred tube of radius about a voxel curves
@@ -343,6 +347,9 @@ def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, backgrou
         H[:, 0, 1] = H[:, 1, 0] = (f[v + sz + sy] - f[v + sz - sy] - f[v - sz + sy] + f[v - sz - sy]) * (0.25 * inv[3])
         H[:, 0, 2] = H[:, 2, 0] = (f[v + sz + 1] - f[v + sz - 1] - f[v - sz + 1] + f[v - sz - 1]) * (0.25 * inv[4])
         H[:, 1, 2] = H[:, 2, 1] = (f[v + sy + 1] - f[v + sy - 1] - f[v - sy + 1] + f[v - sy - 1]) * (0.25 * inv[5])
+        # a line has l1 + l2 < 0 and l3 ~ 0: a non-negative trace cannot qualify (saves most eigh)
+        neg = (H[:, 0, 0] + H[:, 1, 1] + H[:, 2, 2]) < 0
+        v, H = v[neg], H[neg]
         w, vec = np.linalg.eigh(H)
         ok = (w[:, 1] < 0) & (w[:, 2] > line_ratio * w[:, 1])
         v, w, vec = v[ok], w[ok], vec[ok]
@@ -366,10 +373,12 @@ def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, backgrou
 
 
 def _resolve_statistics(image, p: LevelSetParams):
+    """``(m, sigma, threshold, t_below)``; ``t_below`` (see :func:`_otsu_chain`) is None unless estimated."""
     m, sd, t = p.vessel_mean, p.vessel_sd, p.init_threshold
     k = math.sqrt(math.log(1.0 / p.balloon_tau))
+    t_below = None
     if m is None or (sd is None and t is None):
-        em, esd, et = estimate_vessel_statistics(image, tau=p.balloon_tau)
+        em, esd, et, t_below = _vessel_statistics(_intensity_sample(image, 4_000_000), p.balloon_tau)
         if m is None:
             m = em
             if t is None and sd is None:
@@ -380,7 +389,7 @@ def _resolve_statistics(image, p: LevelSetParams):
             raise InputError(f"levelset.init_threshold={t} must be below vessel_mean={m} to estimate vessel_sd")
     if t is None:
         t = m - sd * k
-    return float(m), float(sd), float(t)
+    return float(m), float(sd), float(t), t_below
 
 
 # --------------------------------------------------------------------------- edge map
@@ -520,7 +529,7 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         if sm.shape != img.shape or not sm.any():
             raise InputError(f"statistics_mask: expected a non-empty bool array of shape {img.shape}")
         stats_img = img[sm]
-    m, sd, thr = _resolve_statistics(stats_img, params)
+    m, sd, thr, t_below = _resolve_statistics(stats_img, params)
     if init_mask is None:
         init_mask = img >= thr
     else:
@@ -646,8 +655,9 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         phi = w_phi.numpy()
     thin = {}
     if params.thin_vessel_sd:
-        thin = _add_thin_vessels(phi, img, h, thr, float(params.thin_vessel_sd), int(params.thin_vessel_min_voxels),
-                                 statistics_mask, noise_region)
+        upper = m + sd * math.sqrt(math.log(1.0 / params.balloon_tau))  # eq. (1) is negative above it
+        thin = _add_thin_vessels(phi, img, h, thr, upper, float(params.thin_vessel_sd),
+                                 int(params.thin_vessel_min_voxels), statistics_mask, noise_region, t_below)
     if progress is not None:
         progress(n_iter, n_iter)
     report = {
@@ -661,13 +671,15 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
     return LevelSetResult(phi, m, sd, thr, it, converged, report)
 
 
-def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, k: float, min_voxels: int,
-                      stats_mask: np.ndarray | None, noise_region: np.ndarray | None) -> dict:
+def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, upper: float, k: float,
+                      min_voxels: int, stats_mask: np.ndarray | None, noise_region: np.ndarray | None,
+                      t_below: float | None) -> dict:
     """Join the thin-vessel ridges to ``phi`` in place (one-voxel tubes); returns report entries.
 
     The background noise is estimated separately inside and outside ``noise_region`` (the
     voxels the diffusion changed: its noise is lower than the data's), each part with its
-    own floor. A ridge voxel gets ``phi = -h_min / 2`` and its outside neighbours at most
+    own floor; voxels brighter than ``upper`` (where eq. (1) shrinks the contour: brighter than
+    any vessel, bone) are not examined. A ridge voxel gets ``phi = -h_min / 2`` and its outside neighbours at most
     ``+h_min / 2``, so the zero level passes halfway between them (S0 and the radius stage
     see a tube one voxel wide).
     """
@@ -675,14 +687,16 @@ def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, k: 
 
     t0 = time.perf_counter()
     inside = phi < 0
-    step = max(1, img.size // 8_000_000)
+    step = max(1, img.size // 2_000_000)
     flat = img.reshape(-1)[::step]
 
     def sample(mask):  # a strided sample of the voxels of mask (None: all)
         return flat if mask is None else flat[np.asarray(mask, bool).reshape(-1)[::step]]
 
-    t_below, _t, _sel = _otsu_chain(sample(stats_mask).astype(np.float64), 0.15)
+    if t_below is None:
+        t_below, _t, _sel = _otsu_chain(sample(stats_mask).astype(np.float64), 0.15)
     t_below = t_below if t_below < threshold else float(img.min())
+    too_bright = img > np.float32(upper)
     parts = [None] if noise_region is None else [np.asarray(noise_region, bool), ~np.asarray(noise_region, bool)]
     ridge = np.zeros(img.shape, bool)
     rep = {"thin_vessel_parts": []}
@@ -697,8 +711,10 @@ def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, k: 
                                          "noise_sd": noise, "floor": floor})
         if not (noise > 0 and floor < float(img.max())):
             continue  # a constant part (a fill) has nothing to find
-        excl = inside if part is None else inside | ~part
+        excl = inside | too_bright if part is None else inside | too_bright | ~part
         ridge |= thin_vessel_ridges(img, h, floor=floor, background=bg, exclude=excl)
+        del excl
+    del too_bright
     n_ridge = int(np.count_nonzero(ridge))
     n = 0
     if n_ridge:
@@ -717,9 +733,19 @@ def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, k: 
             del lab
         n = int(np.count_nonzero(r))
         half = np.float32(0.5 * float(np.min(h)))
-        near = ndi.binary_dilation(r, structure=np.ones((3, 3, 3), bool)) & ~r & ~inside[box]
         sub = phi[box]
-        sub[near] = np.minimum(sub[near], half)
+        # the 26 neighbours of the ridge voxels (index arithmetic: the ridge is sparse)
+        rz, ry, rx = np.nonzero(r)
+        for dz in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    if dz == dy == dx == 0:
+                        continue
+                    z, y, x = rz + dz, ry + dy, rx + dx
+                    ok = (z >= 0) & (z < r.shape[0]) & (y >= 0) & (y < r.shape[1]) & (x >= 0) & (x < r.shape[2])
+                    z, y, x = z[ok], y[ok], x[ok]
+                    out = sub[z, y, x] >= 0  # outside (not inside, not already a ridge voxel)
+                    sub[z[out], y[out], x[out]] = np.minimum(sub[z[out], y[out], x[out]], half)
         sub[r] = -half
     rep.update({"thin_vessel_ridge_voxels": n_ridge, "thin_vessel_voxels": n,
                 "thin_vessel_seconds": round(time.perf_counter() - t0, 3)})

@@ -499,7 +499,7 @@ def test_vascusynth_found_and_false_positive_length(shared_data):
     print(f"vascusynth: truth {truth.total_length():.2f}, found {found:.3f} of its length within one voxel "
           f"({np.mean(d_t[thick] <= h):.3f} of vessels with r >= 1 voxel); ours {g.total_length():.2f}, "
           f"false positive {false_pos:.2f} ({false_pos / g.total_length():.3f} of ours)")
-    # measured: 0.673 of the length (0.822 for r >= 1 voxel), false positives 0.022 of ours;
+    # measured: 0.669 of the length (0.813 for r >= 1 voxel), false positives 0.019 of ours;
     # before the thin-vessel completion of the level set: 0.145 (0.587), 0.013
     assert found > 0.6
     assert np.mean(d_t[thick] <= h) > 0.75
