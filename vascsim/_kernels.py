@@ -956,6 +956,7 @@ def capsule_band_kernel(
     cell_rest: wp.array(dtype=wp.float32),
     cand_idx: wp.array(dtype=wp.int32),
     cand_key: wp.array(dtype=wp.float32),
+    cand_grad: wp.array(dtype=wp.vec3),
     # In: points (thread i answers point order[base + i] when use_order, else base + i) and frame
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
@@ -1008,10 +1009,15 @@ def capsule_band_kernel(
         r = wp.length(p - centre)
         slack = r + 4.0 * tol
         cut = bool(False)
+        dp = p - centre
         for m in range(start, start + count):
-            if cand_key[m] - slack > fmin:
+            key = cand_key[m]
+            if key - slack > fmin:
                 cut = True
                 break
+            # f_k is convex (a convex body's signed distance): f_k(p) >= key + grad_k . (p - c)
+            if key + wp.dot(cand_grad[m], dp) - 4.0 * tol > fmin:
+                continue
             j = cand_idx[m]
             f, n = rc_eval(p, prim_a[j], prim_b[j], prim_c[j])
             if f < fmin or (f == fmin and j < jmin):
@@ -1030,10 +1036,14 @@ def capsule_band_kernel(
                 rq = wp.length(qs - centre) + 4.0 * tol
                 cov = bool(False)
                 cut2 = bool(False)
+                dq = qs - centre
                 for m in range(start, start + count):
-                    if cand_key[m] - rq > -tol:
+                    key = cand_key[m]
+                    if key - rq > -tol:
                         cut2 = True
                         break
+                    if key + wp.dot(cand_grad[m], dq) - 4.0 * tol >= -tol:
+                        continue
                     k = cand_idx[m]
                     if k != jmin:
                         if rc_sdf(qs, k, prim_a, prim_b, prim_c) < -tol:
@@ -1082,6 +1092,7 @@ def mesh_band_kernel(
     cell_rest: wp.array(dtype=wp.float32),
     cand_idx: wp.array(dtype=wp.int32),
     cand_key: wp.array(dtype=wp.float32),
+    cand_grad: wp.array(dtype=wp.vec3),
     # In: points and frame (as capsule_band_kernel)
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
@@ -1133,10 +1144,15 @@ def mesh_band_kernel(
     bq = wp.vec3(0.0)
     bw = wp.vec3(0.0)
     cut = bool(False)
+    dp = p - centre
     for m in range(start, start + count):
-        if cand_key[m] - slack > best:
+        key = cand_key[m]
+        if key - slack > best:
             cut = True
             break
+        # the distance to a triangle is convex: d_t(p) >= key + grad_t . (p - c)
+        if key + wp.dot(cand_grad[m], dp) - 4.0 * tol > best:
+            continue
         fi = cand_idx[m]
         qq, ww = tri_closest(p, tri_a[fi], tri_b[fi], tri_c[fi])
         dd = wp.length(p - qq)
@@ -1187,8 +1203,8 @@ def mesh_band_kernel(
 
 
 @wp.func
-def topk_insert(cand_idx: wp.array(dtype=wp.int32), cand_key: wp.array(dtype=wp.float32), s: int, n: int,
-                kmax: int, k: int, key: float):
+def topk_insert(cand_idx: wp.array(dtype=wp.int32), cand_key: wp.array(dtype=wp.float32),
+                cand_grad: wp.array(dtype=wp.vec3), s: int, n: int, kmax: int, k: int, key: float, grad: wp.vec3):
     """Insert (key, k) into the sorted entries s..s+n-1 (n <= kmax, ordered by (key, index)),
     keeping the kmax smallest; returns (new n, the key dropped or +inf)."""
     dropped = float(wp.inf)
@@ -1212,11 +1228,13 @@ def topk_insert(cand_idx: wp.array(dtype=wp.int32), cand_key: wp.array(dtype=wp.
             if kb > key or (kb == key and ib > k):
                 cand_key[s + m] = kb
                 cand_idx[s + m] = ib
+                cand_grad[s + m] = cand_grad[s + m - 1]
                 m -= 1
             else:
                 break
         cand_key[s + m] = key
         cand_idx[s + m] = k
+        cand_grad[s + m] = grad
     return n, dropped
 
 
@@ -1236,6 +1254,7 @@ def band_capsule_lists_kernel(
     rest: wp.array(dtype=wp.float32),
     cand_idx: wp.array(dtype=wp.int32),
     cand_key: wp.array(dtype=wp.float32),
+    cand_grad: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
     c = centres[i]
@@ -1246,9 +1265,9 @@ def band_capsule_lists_kernel(
     s = i * kmax
     lost = float(wp.inf)
     while wp.bvh_query_next(q, k):
-        f = rc_sdf(c, k, prim_a, prim_b, prim_c)
+        f, g = rc_eval(c, prim_a[k], prim_b[k], prim_c[k])
         if f <= rr:
-            n, dr = topk_insert(cand_idx, cand_key, s, n, kmax, k, f)
+            n, dr = topk_insert(cand_idx, cand_key, cand_grad, s, n, kmax, k, f, g)
             lost = wp.min(lost, dr)
     counts[i] = n
     rest[i] = lost
@@ -1269,6 +1288,7 @@ def band_mesh_lists_kernel(
     rest: wp.array(dtype=wp.float32),
     cand_idx: wp.array(dtype=wp.int32),
     cand_key: wp.array(dtype=wp.float32),
+    cand_grad: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
     c = centres[i]
@@ -1282,7 +1302,10 @@ def band_mesh_lists_kernel(
         qq, ww = tri_closest(c, tri_a[fi], tri_b[fi], tri_c[fi])
         dd = wp.length(c - qq)
         if dd <= rr:
-            n, dr = topk_insert(cand_idx, cand_key, s, n, kmax, fi, dd)
+            g = wp.vec3(0.0)
+            if dd > 0.0:
+                g = (c - qq) / dd
+            n, dr = topk_insert(cand_idx, cand_key, cand_grad, s, n, kmax, fi, dd, g)
             lost = wp.min(lost, dr)
     counts[i] = n
     rest[i] = lost

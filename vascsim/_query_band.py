@@ -14,7 +14,9 @@ vessel wall (the union of every wall the query has: capsules and mesh). Each cel
   of the nearest faces of the cell's points.
 
 Lists are sorted by that distance from ``c`` (``key``); distances are 1-Lipschitz, so a query
-stops at the first candidate with ``key - |p - c| > best``. The answer is exact by construction
+stops at the first candidate with ``key - |p - c| > best``. Each candidate also stores its
+gradient at ``c``: a round cone's signed distance and a triangle's distance are convex, so
+``key + grad . (p - c)`` bounds it from below and skips most candidates before the stop. The answer is exact by construction
 (the tests compare it with brute force and with the BVH path). Lists keep the ``max_list``
 candidates of smallest key; the smallest key left out (``cell_rest``) certifies an answer found
 without reaching the list's end (``best < rest - |p - c|``), and a point it cannot certify takes
@@ -48,11 +50,13 @@ class Band:
     cell_rest: object
     cand_idx: object
     cand_key: object
+    cand_grad: object
     stats: dict = field(default_factory=dict)
 
     def launch_args(self, wp):
         return [wp.vec3(*self.lo.astype(np.float32)), float(self.h), wp.vec3i(*self.bdims.astype(np.int32)),
-                self.block_table, self.cell_range, self.cell_rest, self.cand_idx, self.cand_key]
+                self.block_table, self.cell_range, self.cell_rest, self.cand_idx, self.cand_key,
+                self.cand_grad]
 
 
 def _triangle_samples(t, h):
@@ -165,7 +169,7 @@ def build_band(q, geometry: str, *, cell_mm: float, band_mm: float, max_list: in
     kmax = int(max_list)
     cnt = np.zeros(0, np.int64)
     rest = np.zeros(0, np.float32)
-    idx_parts, key_parts = [], []
+    idx_parts, key_parts, grad_parts = [], [], []
     step = max(1, (1 << 24) // kmax)  # cells per launch (bounds the scratch: 16 M entries)
     for s0 in range(0, n, step):
         s1 = min(n, s0 + step)
@@ -176,11 +180,13 @@ def build_band(q, geometry: str, *, cell_mm: float, band_mm: float, max_list: in
         rest_w = wp.zeros(m_, dtype=wp.float32, device=dev)
         ci = wp.zeros(m_ * kmax, dtype=wp.int32, device=dev)
         ck = wp.zeros(m_ * kmax, dtype=wp.float32, device=dev)
-        wp.launch(kern, dim=m_, device=dev, inputs=head + [c_w, r_w, kmax], outputs=[counts, rest_w, ci, ck])
+        cg = wp.zeros(m_ * kmax, dtype=wp.vec3, device=dev)
+        wp.launch(kern, dim=m_, device=dev, inputs=head + [c_w, r_w, kmax], outputs=[counts, rest_w, ci, ck, cg])
         cn = counts.numpy().astype(np.int64)
         used = (np.arange(kmax)[None, :] < cn[:, None]).ravel()
         idx_parts.append(ci.numpy()[used])
         key_parts.append(ck.numpy()[used])
+        grad_parts.append(cg.numpy()[used])
         cnt = np.concatenate([cnt, cn])
         rest = np.concatenate([rest, rest_w.numpy()])
     keep = cnt > 0
@@ -197,6 +203,8 @@ def build_band(q, geometry: str, *, cell_mm: float, band_mm: float, max_list: in
     key_all = np.concatenate(key_parts) if key_parts else np.zeros(0, np.float32)
     cand_idx = wp.array(idx_all if total else np.zeros(1, np.int32), dtype=wp.int32, device=dev)
     cand_key = wp.array(key_all if total else np.zeros(1, np.float32), dtype=wp.float32, device=dev)
+    grad_all = np.concatenate(grad_parts) if grad_parts else np.zeros((0, 3), np.float32)
+    cand_grad = wp.array(grad_all if total else np.zeros((1, 3), np.float32), dtype=wp.vec3, device=dev)
 
     # bricks
     blk = cells // BLOCK
@@ -215,8 +223,8 @@ def build_band(q, geometry: str, *, cell_mm: float, band_mm: float, max_list: in
                 block_table=wp.array(table, dtype=wp.int32, device=dev),
                 cell_range=wp.array(rng, dtype=wp.vec2i, device=dev),
                 cell_rest=wp.array(rst, dtype=wp.float32, device=dev),
-                cand_idx=cand_idx, cand_key=cand_key)
-    nbytes = table.nbytes + rng.nbytes + rst.nbytes + 8 * max(total, 1)
+                cand_idx=cand_idx, cand_key=cand_key, cand_grad=cand_grad)
+    nbytes = table.nbytes + rng.nbytes + rst.nbytes + 20 * max(total, 1)
     band.stats = dict(cell_mm=h, band_mm=float(band_mm), cells=int(n), candidates=total,
                       mean_list=float(total / max(n, 1)), list_cap=kmax,
                       truncated=int(np.isfinite(rest).sum()), bricks=int(len(ub)), bytes=int(nbytes),
