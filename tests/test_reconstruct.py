@@ -504,3 +504,34 @@ def test_vascusynth_found_and_false_positive_length(shared_data):
     assert found > 0.6
     assert np.mean(d_t[thick] <= h) > 0.75
     assert false_pos / g.total_length() < 0.05
+
+
+def test_phantom_thin_tubes_are_found():
+    """The built-in phantom (pose 0, walls stripped): its four 0.78 mm tubes (1.3 voxels) are found.
+
+    Measured: 0.99 / 0.48 / 1.00 / 0.89 of their length within 0.6 mm (the level set alone:
+    0.00 / 0.00 / 0.06 / 0.00); false-positive length 0.005 of ours.
+    """
+    from scipy.spatial import cKDTree
+
+    from recon.phantom import simulate_scan, strip_walls
+
+    scan = simulate_scan(0, seed=0)
+    g = reconstruct(strip_walls(scan), FAST).graph
+
+    def dense(branches, step=0.1):
+        out = []
+        for b in branches:
+            for a, c in zip(b.points[:-1], b.points[1:]):
+                n = max(1, int(np.ceil(np.linalg.norm(c - a) / step)))
+                out.append(a + (c - a) * (np.arange(n)[:, None] / n))
+        return np.vstack(out)
+
+    ours = dense(g.branches.values())
+    tree = cKDTree(ours)
+    thin = [b for b in scan.graph.branches.values() if b.radii.mean() < 0.8]
+    assert len(thin) == 4
+    found = [float(np.mean(tree.query(dense([b]))[0] <= 0.6)) for b in thin]
+    assert np.mean(found) > 0.7 and min(found) > 0.3, found
+    d_o, _ = cKDTree(dense(scan.graph.branches.values())).query(ours)
+    assert np.mean(d_o > 1.25) < 0.03
