@@ -451,18 +451,55 @@ def test_vmtk_aorta_isosurface_and_centerlines(aorta):
     assert cl["vmtk_to_ours_max_mm"] < 3 * voxel  # every vmtk centerline point has ours nearby
 
 
+def _area_samples(verts, faces, n, seed=0):
+    """Points spread uniformly by area over a triangle mesh (the MESH tool's convention)."""
+    rng = np.random.default_rng(seed)
+    t = verts[faces]
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    k = rng.choice(len(faces), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = t[k]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), k
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason="recon.mesh contracts the aorta's closely spaced joints (a side branch every 10-20 mm, "
-                          "radius 8-10 mm) into one coarse patch; the branch tubes themselves are within 0.5 mm of S0",
-                   strict=False)
 def test_vmtk_aorta_smooth_surface(aorta):
-    vol, res, rv, rf, _ = aorta
+    """Our smooth L2 against vmtk's surface, both ways, within one voxel.
+
+    Distances are means over points spread by area (a mean over vertices would weigh every
+    small branch as much as the aorta: each tube has the same vertices per ring). vmtk
+    segmented the aorta and the iliac arteries only; from our side the comparison takes the
+    branches that lie on vmtk's centerlines and the joints between them, not the side branches
+    vmtk left out (their stumps lie within a few mm of vmtk's wall)."""
+    from scipy.spatial import cKDTree
+
+    vol, res, rv, rf, ref_cl = aorta
     voxel = float(vol.spacing[:2].mean())
-    tf, _ = res.surface.levels[-1].triangulate()
-    fig = _surface_figures(res.surface.levels[-1].vertices, tf, rv, rf)
-    print("vmtk aorta L2:", json.dumps(fig))
+    surf = res.surface.levels[-1]
     assert res.surface.report["ok"]
-    assert fig["vmtk_to_ours_mean_mm"] < voxel and fig["ours_to_vmtk_mean_mm"] < voxel
+    t = res.surface.report["tiling"]
+    assert t["clusters_merged"] == 0 and t["swallowed_branches"] == [], t
+    tf, fidx = surf.triangulate()
+    tree = cKDTree(ref_cl)
+    on_vmtk = {b.id for b in res.graph.branches.values()
+               if np.median(tree.query(b.points)[0]) < max(float(np.median(b.radii)), 2.0)}
+    assert len(on_vmtk) >= 4, on_vmtk  # aorta, both iliacs and beyond
+    fb = surf.face_branch[fidx]
+    keep = np.array([b < 0 or int(b) in on_vmtk for b in fb])
+    lo, hi = rv.min(axis=0), rv.max(axis=0)
+    P, _ = _area_samples(surf.vertices, tf[keep], 100_000)
+    P = P[(P[:, 1] > lo[1] + 3) & (P[:, 1] < hi[1] - 3)]
+    Q, _ = _area_samples(rv, rf, 100_000, seed=1)
+    Q = Q[(Q[:, 1] > lo[1] + 3) & (Q[:, 1] < hi[1] - 3)]
+    ours_to_vmtk = _point_to_surface(P, rv, rf)
+    vmtk_to_ours = _point_to_surface(Q, surf.vertices, tf)
+    fig = {"ours_to_vmtk_mean_mm": float(ours_to_vmtk.mean()), "vmtk_to_ours_mean_mm": float(vmtk_to_ours.mean()),
+           "ours_to_vmtk_p90_mm": float(np.percentile(ours_to_vmtk, 90)),
+           "vmtk_to_ours_p90_mm": float(np.percentile(vmtk_to_ours, 90)), "voxel_mm": voxel}
+    print("vmtk aorta L2:", json.dumps(fig))
+    assert fig["vmtk_to_ours_mean_mm"] < voxel and fig["ours_to_vmtk_mean_mm"] < voxel, fig
 
 
 @pytest.mark.slow
