@@ -423,7 +423,8 @@ def _merge_runs(c, r, tol_mm, tol_frac=None, protect=None):
 
 
 def _distinct(c, r, rel=1e-6):
-    """Indices of sections that are not (nearly) on top of the previous kept one; ends kept."""
+    """Indices of sections that are not (nearly) on top of the previous kept one; ends kept,
+    unless contained in their neighbour (below)."""
     keep = [0]
     for k in range(1, len(c)):
         if np.linalg.norm(c[k] - c[keep[-1]]) > rel * max(r[k], r[keep[-1]]):
@@ -432,6 +433,17 @@ def _distinct(c, r, rel=1e-6):
             keep[-1] = k
     if len(keep) < 2:
         raise InputError(f"sections: a branch has no two distinct cross-sections (centres {c[0]} .. {c[-1]})")
+    # an end section whose sphere lies inside its neighbour's adds nothing to the lumen union (the
+    # hull of the two is the bigger sphere), but a wall ring on it runs inward through that sphere
+    # and leaves its far side bare (a demo phantom's loop closing in a 0.12 mm pinch opened a
+    # 1.3 mm gap against a 0.889 mm wire): drop it, so the end, its dome or its opening, is the
+    # bigger section
+    def inside(i, j):
+        return np.linalg.norm(c[keep[i]] - c[keep[j]]) + r[keep[i]] <= r[keep[j]] * (1 + 1e-9)
+    while len(keep) > 2 and inside(-1, -2):
+        keep.pop()
+    while len(keep) > 2 and inside(0, 1):
+        keep.pop(0)
     return np.asarray(keep)
 
 
@@ -621,6 +633,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
     ring_count = {}
     ring_stats = []  # (gap, env, env_probe) per segment end
     end_caps = []    # (branch, J, r, w, kind) for gap sampling
+    open_ends = []   # (centre, outward tangent, reach mm) of every branch end at a node of degree 1
 
     def add(p0, p1, w, bid, seg, ring, kind, level, s0, s1):
         n = len(p0)
@@ -664,6 +677,10 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
             np.tile(np.arange(K), nseg), RING, 0, np.repeat(s0, K), np.repeat(s1, K))
         # domes at ends shared with other branches
         b = graph.branches.get(bid)
+        if b is not None and deg.get(b.target, 0) == 1:
+            open_ends.append((c[ib[-1]], t[ib[-1]], 2.0 * (r[ib[-1]] + w[-1])))
+        if b is not None and deg.get(b.source, 0) == 1:
+            open_ends.append((c[ia[0]], -t[ia[0]], 2.0 * (r[ia[0]] + w[0])))
         ends = []
         if b is not None and deg.get(b.target, 0) >= 2:
             ends.append((DOME_TARGET, ib[-1], t[ib[-1]], u[ib[-1]], w[-1], segs[-1], s1[-1]))
@@ -703,7 +720,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
     wp = WallProxies(pieces["p0"], pieces["p1"], pieces["radius"], pieces["branch"], pieces["segment"],
                      pieces["ring"], pieces["piece"], pieces["kind"], pieces["level"], ring_count, report)
     if measure_gaps:
-        jg = _junction_gaps(wp, lumen, pieces["cut_segments"], end_caps, probe)
+        jg = _junction_gaps(wp, lumen, pieces["cut_segments"], end_caps, probe, open_ends)
         report.update(jg)
         report["gap_max_mm"] = float(max(0.0, report["ring_gap_max_mm"], jg["junction_gap_max_mm"]))
         report["gap_below_instrument"] = bool(report["gap_max_mm"] < thinnest_instrument_mm)
@@ -802,19 +819,31 @@ def _perp_basis(w):
     return a, np.cross(w, a)
 
 
-def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_caps, probe):
-    """Largest wall gap near junctions, sampled on the wall's mid-surface (see module doc)."""
+def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_caps, probe, open_ends=()):
+    """Largest wall gap near junctions, sampled on the wall's mid-surface (see module doc).
+
+    Samples past the end plane of an open vessel end and within ``reach`` of its centre
+    (``open_ends``: (centre, outward tangent, reach) of the end cross-section, whose plane is the
+    plane of its wall ring; reach twice the ring's outer radius) are in the vessel's own opening, not a gap
+    in its wall: the lumen's round-cone cap and its sides reach past a ring plane tilted against
+    the segment axis, and were once reported as a 1.96 mm gap on a demo phantom."""
     w_of = {}
     for b, s, w in zip(walls.branch.tolist(), walls.segment.tolist(), walls.radius.tolist()):
         w_of[(b, s)] = max(w, w_of.get((b, s), 0.0))
-    near = set()
-    for b, s in cut_segments:
-        near.update({(b, s - 1), (b, s), (b, s + 1)})
-    qs, ws, where = [], [], []
-    for j in range(len(lumen)):
-        key = (int(lumen.branch[j]), int(lumen.segment[j]))
-        if key not in near:
+    # cut segments and their neighbours along the branch (walls.segment and cut_segments name a
+    # segment by its start cross-section, lumen.sec0; neighbours are the next rows of ``lumen``)
+    row_of = {(int(b), int(k)): j for j, (b, k) in enumerate(zip(lumen.branch, lumen.sec0))}
+    near_rows = set()
+    for key in cut_segments:
+        j = row_of.get((int(key[0]), int(key[1])))
+        if j is None:
             continue
+        for jj in (j - 1, j, j + 1):
+            if 0 <= jj < len(lumen) and lumen.branch[jj] == key[0]:
+                near_rows.add(jj)
+    qs, ws, where = [], [], []
+    for j in sorted(near_rows):
+        key = (int(lumen.branch[j]), int(lumen.sec0[j]))
         wj = w_of.get(key)
         if wj is None:
             wj = 0.5 * min(lumen.r0[j], lumen.r1[j])
@@ -850,6 +879,9 @@ def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_ca
     bq = np.concatenate(where)
     sd = union_sdf_knn(q, lumen.p0, lumen.p1, lumen.r0, lumen.r1)
     on_mid = sd >= wq * (1 - 0.02)
+    for c_end, t_end, reach_end in open_ends:
+        dq = q - c_end
+        on_mid &= ~((dq @ t_end > 0.0) & (np.einsum("ij,ij->i", dq, dq) <= reach_end * reach_end))
     q, wq, bq = q[on_mid], wq[on_mid], bq[on_mid]
     # a clearance above the instrument radius is a gap the instrument passes: no need to look further
     reach = 2.0 * probe

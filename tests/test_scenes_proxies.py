@@ -169,6 +169,55 @@ def test_junction_gap_detects_a_missing_dome():
     assert _junction_gaps(wp, lp, near, ends, 0.5 * INSTR)["junction_gap_max_mm"] < INSTR
 
 
+def test_open_end_is_not_a_gap():
+    """Past the plane of an open end's wall ring is the vessel's own opening, not a gap in its
+    wall: with the end section's tangent tilted 30 degrees against its segment's axis, the lumen's
+    sides reach past the ring on one side, where the sampler once found no wall (a demo phantom
+    reported 1.96 mm against its 0.889 mm wire); wall_proxies now leaves those samples out."""
+    from scenes.proxies import _junction_gaps
+
+    g = straight_tube(radius=2.0, n=7)               # 10 mm sections, both ends open (degree 1)
+    sec = centerline_sections(g)
+    s = sec[0]
+    a = math.radians(30.0)
+    s.tangents[0] = [math.sin(a), 0.0, math.cos(a)]  # ups stay (1, 0, 0): perpendicular
+    lp = lumen_proxies(sec)
+    wp = wall_proxies(sec, g, lp, thinnest_instrument_mm=INSTR, params=ProxyParams(wall_radius_frac=0.5))
+    assert wp.report["ring_gap_max_mm"] < 0            # every ring is closed
+    near = {(int(b), int(k)) for b, k in zip(lp.branch, lp.segment)}
+    w = 1.0
+    ends = [(s.centers[0], -s.tangents[0], 2 * (2.0 + w)), (s.centers[-1], s.tangents[-1], 2 * (2.0 + w))]
+    # without the end planes the sampler sees no wall within reach past the tilted ring ...
+    assert _junction_gaps(wp, lp, near, [], 0.5 * INSTR)["junction_gap_max_mm"] >= INSTR
+    # ... with them, the tube's sides are closed everywhere
+    out = _junction_gaps(wp, lp, near, [], 0.5 * INSTR, ends)
+    assert out["junction_gap_samples"] > 1000 and out["junction_gap_max_mm"] < INSTR
+
+
+def test_end_section_inside_its_neighbour_is_dropped():
+    """A branch whose last cross-section lies inside the one before (a pinch at a node) keeps
+    its lumen union and gets no wall ring running inward through the bigger sphere: such a ring
+    left the sphere's far side bare (1.3 mm gap on a demo phantom) and, with w from the pinch's
+    radius, inflated the branch's ring count."""
+    from scenes.proxies import Sections
+
+    g = straight_tube(radius=2.0, n=7)
+    sec = centerline_sections(g)
+    s = sec[0]
+    ref = wall_proxies(sec, g, lumen_proxies(sec), thinnest_instrument_mm=INSTR)
+    c = s.centers.copy()
+    c[-1] = c[-2] + 0.5 * (c[-1] - c[-2]) / np.linalg.norm(c[-1] - c[-2])   # 0.5 mm on, radius 0.3
+    r = s.radii.copy()
+    r[-1] = 0.3
+    pinched = {0: Sections(s.s.copy(), c, s.tangents.copy(), s.ups.copy(), r)}
+    lp = lumen_proxies(pinched)
+    assert len(lp) == len(c) - 2 and lp.sec1[-1] == len(c) - 2
+    wp = wall_proxies(pinched, g, lp, thinnest_instrument_mm=INSTR)
+    assert wp.ring_count[0] == ref.ring_count[0]
+    for p in (wp.p0, wp.p1):                           # every axis point at r + w from the centreline
+        np.testing.assert_allclose(np.linalg.norm(p[:, :2], axis=1), 2.0 + wp.radius, rtol=1e-12)
+
+
 def test_bad_parameters_raise_input_errors():
     g = straight_tube()
     sec = centerline_sections(g)

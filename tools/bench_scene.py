@@ -150,13 +150,16 @@ def push_rate(xml: Path, steps: int, speed=0.02, lever: dict | None = None) -> d
     # physics check, untimed: the same push again, recording the deepest contact
     d2 = mujoco.MjData(m)
     d2.ctrl[m.actuator("wire/wire_push").id] = speed
-    deepest = 0.0
+    deepest, touching, niter = 0.0, 0, 0
     for _ in range(steps):
         mujoco.mj_step(m, d2)
+        niter += int(d2.solver_niter[0])
         if d2.ncon:
+            touching += 1
             deepest = min(deepest, float(d2.contact.dist[:d2.ncon].min()))
     return {"sps": steps / el, "cps": steps / cpu, "ncon": ncon / steps, "travel": travel,
-            "deepest_mm": deepest * 1e3, "finite": bool(np.all(np.isfinite(d.qpos)))}
+            "deepest_mm": deepest * 1e3, "finite": bool(np.all(np.isfinite(d.qpos))),
+            "contact_steps": touching / steps, "solver_iterations": niter / steps}
 
 
 def levers(rows: dict, steps: int, repeats: int) -> list[dict]:
@@ -237,7 +240,12 @@ def main(argv=None) -> int:
                   "steps_per_cpu_s_best": round(max(x["cps"] for x in runs), 1),
                   "mean_contacts": round(statistics.mean(x["ncon"] for x in runs), 2),
                   "tip_travel_mm": round(statistics.mean(x["travel"] for x in runs), 2),
-                  "deepest_contact_mm": round(min(x["deepest_mm"] for x in runs), 3)}
+                  "deepest_contact_mm": round(min(x["deepest_mm"] for x in runs), 3),
+                  # steps with any contact pay the constraint solve (PGS, then the discrete
+                  # integrator's update in the constrained metric); the share of such steps and the
+                  # solver's iterations per step (cap: options.iterations) explain the rates
+                  "steps_with_contact": round(statistics.mean(x["contact_steps"] for x in runs), 3),
+                  "solver_iterations_mean": round(statistics.mean(x["solver_iterations"] for x in runs), 2)}
     o, c = res["ours"], res["cathsim"]
     res["ratio_steps_per_s"] = round(o["steps_per_s_median"] / c["steps_per_s_median"], 3)
     res["ratio_steps_per_cpu_s"] = round(o["steps_per_cpu_s_median"] / c["steps_per_cpu_s_median"], 3)
@@ -250,11 +258,12 @@ def main(argv=None) -> int:
     if lever_rows is not None:
         res["levers"] = lever_rows
     print(f"{'scene':10s} {'geoms':>7s} {'nv':>5s} {'compile s':>10s} {'steps/s med':>12s} {'steps/s best':>13s} "
-          f"{'steps/cpu-s':>12s} {'contacts':>9s} {'tip mm':>7s} {'deepest mm':>11s}")
+          f"{'steps/cpu-s':>12s} {'contacts':>9s} {'w/contact':>10s} {'iters':>6s} {'tip mm':>7s} {'deepest mm':>11s}")
     for k in ("ours", "cathsim"):
         r = res[k]
         print(f"{k:10s} {r['ngeom']:7d} {r['nv']:5d} {r['compile_s_best']:10.4f} {r['steps_per_s_median']:12.1f} "
               f"{r['steps_per_s_best']:13.1f} {r['steps_per_cpu_s_median']:12.1f} {r['mean_contacts']:9.2f} "
+              f"{r['steps_with_contact']:10.3f} {r['solver_iterations_mean']:6.2f} "
               f"{r['tip_travel_mm']:7.2f} {r['deepest_contact_mm']:11.3f}")
     print(f"ratio ours/CathSim: steps/s {res['ratio_steps_per_s']:.3f}x (per CPU second {res['ratio_steps_per_cpu_s']:.3f}x), "
           f"compile {res['ratio_compile_speed']:.1f}x faster; real time (>= 1000 steps per CPU second at 1 ms): "
