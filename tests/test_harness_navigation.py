@@ -9,6 +9,17 @@ bend is spread over its 30 mm soft tip (a radius of curvature of ~38 mm), so at 
 T-junction into 1.3 mm vessels (the demo network's basilar tip) the tip cannot point into either
 branch; retracting and retrying with another roll, and sweeping every roll while creeping in (tried,
 not kept), do not get it in. A more sharply shaped tip (a wire option of ``scenes``) would.
+
+Known limit (``test_thin_wire_stays_inside_at_a_65_degree_side_branch``, strict xfail): with the
+0.014" preset at the scene's 1 ms step, from about step 1150 the tip's last bending joints swing
+back and forth while the tip is held about 8 mm into the side branch; tip points move 0.2-1.5 mm
+per step and at step 1227 (1302 before this change) a point near the joint is pushed
+about 0.4 mm through the side branch's wall. Native mode (MuJoCo's own contacts) escapes there too
+(step 1477), and at a 0.5 ms step the same query-mode run stays inside for 5000 steps (max
+penetration 0.016 mm; ``test_thin_wire_at_half_the_step_stays_inside``): a step-size limit of the
+thin wire's dynamics in contact, not a candidate miss (every penetrating point was in the solve;
+the one-step snap that a candidate miss would let through is ``tests/test_harness_snap.py``).
+Not settled: stiffness, damping, friction, refactorising every step, 3 samples per capsule.
 """
 
 from __future__ import annotations
@@ -62,6 +73,44 @@ def test_tip_turned_into_a_65_degree_side_branch(tmp_path_factory):
     past = tip[:, 0] > 4.0
     assert past.any()
     assert np.all(np.hypot(tip[past, 1], tip[past, 2]) > 1.8)
+
+
+@pytest.fixture(scope="module")
+def side65_thin(tmp_path_factory):
+    from scenes.build import build_scene
+
+    g, end = side_branch_graph(65.0, 25.0)
+    d = tmp_path_factory.mktemp("nav") / "side65_014"
+    d.mkdir()
+    build_scene(g, None, d, formats=("mjcf",), wire="0.014")
+    return d, end
+
+
+@pytest.mark.xfail(strict=True, reason="0.014-inch wire at 1 ms steps: the tip's joints swing in contact near the "
+                                       "joint and a point is pushed through the side branch's wall at step "
+                                       "~1227 (native mode too); inside at 0.5 ms; see the module docstring")
+def test_thin_wire_stays_inside_at_a_65_degree_side_branch(side65_thin):
+    """The 0.014" wire in query mode through the 65-degree side branch at the scene's step: no
+    escape and no excursion beyond the wire radius (the issue-6 bar)."""
+    d, end = side65_thin
+    res = run_scenario(load_scene(d), target=end, mode="query", steps=1500, seed=0, drive=FAST)
+    s = res.summary
+    assert not s["escaped"], f"escaped at step {s['steps']} ({s['stop_reason']})"
+    assert s["max_excursion_mm"] <= s["wire"]["radius_mm"]
+    assert s["max_penetration_mm"] < s["wire"]["radius_mm"]
+
+
+def test_thin_wire_at_half_the_step_stays_inside(side65_thin):
+    """The same run at a 0.5 ms step (1.5 s simulated, past the 1 ms run's escape at 1.22 s):
+    no escape, penetration below the wire radius."""
+    d, end = side65_thin
+    scene = load_scene(d)
+    scene.model.opt.timestep = 0.0005
+    res = run_scenario(scene, target=end, mode="query", steps=3000, seed=0, drive=FAST)
+    s = res.summary
+    assert s["steps"] == 3000 and not s["escaped"], f"stopped ({s['stop_reason']}) at step {s['steps']}"
+    assert s["max_excursion_mm"] <= s["wire"]["radius_mm"]
+    assert s["max_penetration_mm"] < 0.5 * s["wire"]["radius_mm"]
 
 
 @pytest.mark.slow

@@ -59,9 +59,16 @@ def classify_kernel(
     n_on: wp.array(dtype=wp.int32),
     # In: wire radius (mm); the candidate rule of the query-mode response
     radius: wp.float64,
-    prev_pos_mm: wp.array(dtype=wp.vec3d),
-    inv_dt: wp.array(dtype=wp.float64),          # [1 / (time since prev_pos)], 0: no speed estimate
-    h_s: wp.float64,
+    # the body velocities of this step's free joint velocities (zero-copy views of data.cvel and
+    # data.subtree_com while the monitor has them swapped in; angular, linear at the tree's com; m/s)
+    cvel: wp.array2d(dtype=wp.float64),
+    subtree_com: wp.array(dtype=wp.vec3d),
+    point_body: wp.array(dtype=wp.int32),
+    point_root: wp.array(dtype=wp.int32),
+    has_vel: wp.array(dtype=wp.int32),           # [1: cvel holds this step's free velocities, 0: none]
+    reach_s: wp.float64,                         # reach factor * h, s: how far a point can move in a step
+    h_s: wp.float64,                             # the step, s
+    fast_mm: wp.float64,                         # a free motion longer than this within the step is "fast"
     near_mm: wp.float64,                         # activation margin (surface gap), mm
     active: wp.array(dtype=wp.int32),            # pushed in the last step
     # Out (per point of this wire)
@@ -74,7 +81,7 @@ def classify_kernel(
     region: wp.array(dtype=wp.int8),
     clearance: wp.array(dtype=wp.float64),
     pen: wp.array(dtype=wp.float64),
-    flags: wp.array(dtype=wp.int32),             # bit 0 walled, 1 finite, 2 candidate, 3 escaped
+    flags: wp.array(dtype=wp.int32),             # bit 0 walled, 1 finite, 2 candidate, 3 escaped, 4 fast
 ):
     i = wp.tid()
     P = pos_mm[i]
@@ -115,19 +122,28 @@ def classify_kernel(
     pe = wp.float64(0.0)
     if walled and finite:
         pe = wp.max(wp.float64(0.0), -cl)
-    vn = wp.float64(0.0)
-    if inv_dt[0] > wp.float64(0.0):
-        vn = wp.dot(P - prev_pos_mm[i], nrm) * inv_dt[0]
-    pred = -cl + h_s * wp.max(vn, wp.float64(0.0))
+    # a point can move by at most about h |v| within the step (|v|, not only its normal part: the
+    # normal turns along a curved wall and the step is nonlinear in the joint angles)
+    reach = wp.float64(0.0)
+    fast = False
+    if has_vel[0] != 0:
+        b = point_body[i]
+        w = wp.vec3d(cvel[b, 0], cvel[b, 1], cvel[b, 2])
+        v = wp.vec3d(cvel[b, 3], cvel[b, 4], cvel[b, 5]) + wp.cross(w, P * wp.float64(0.001) - subtree_com[point_root[i]])
+        spd = wp.length(v) * wp.float64(1000.0)
+        reach = reach_s * spd
+        fast = h_s * spd > fast_mm
     f = int(0)
     if walled:
         f = f | 1
     if finite:
         f = f | 2
-    if walled and finite and (pred > wp.float64(0.0) or cl < near_mm or active[i] != 0):
+    if walled and finite and (cl < near_mm + reach or active[i] != 0):
         f = f | 4
     if walled and finite and d > radius:
         f = f | 8
+    if fast:
+        f = f | 16
     dist[i] = d
     normal[i] = nrm
     branch[i] = br

@@ -56,6 +56,15 @@ The forces of all candidate points are solved together as the non-negative quadr
 the implicit springs define (an active set with a KKT check), so pushing points never pull.
 Coulomb friction is capped so that it never reverses the sliding velocity within a step.
 
+Which points enter the solve: those touching or pushed in the last step, and every point that can
+reach the wall within this step, judged from its velocity at the end of the step without the wall
+(``v_free``: this step's forces, so a buckled wire that snaps is seen before it moves, not a step
+late), ``clearance < margin + reach_factor h |v_free|``; after the solve, points that the response
+itself brings within reach join and it runs again (``reach_passes``, in steps with fast points). A point whose free motion
+within the step is longer than ``speculative_frac`` wire radii is constrained by the wall where
+that motion takes it (queried there, linearised about that point), not by the nearest wall of its
+start: on a tube's axis that normal is arbitrary, and a 1 mm snap would meet the wall sideways.
+
 In a user's own loop::
 
     from vascsim.query import VesselQuery
@@ -118,6 +127,19 @@ class PenaltyParams:
         Points closer to the wall than this fraction of the wire radius (surface gap), points
         pushed in the last step, and points whose speed would close the gap within the step enter
         the implicit solve; the solve itself decides which of them push (``f > 0``).
+    reach_factor : float
+        A point also enters the solve when its clearance is below ``reach_factor * h * |v|``, with
+        ``v`` its velocity at the end of this step without the wall (from MuJoCo's own forces of
+        this step, so a buckled wire that snaps within one step is seen before it moves); above 1
+        for the step's nonlinearity in the joint angles and the wall's curvature.
+    reach_passes : int
+        In a step with fast candidates (free motion over ``speculative_frac`` radii), points that the
+        wall forces themselves bring within reach (velocities with the response) join after the
+        solve and it runs again, at most this many times.
+    speculative_frac : float
+        Candidates that can move more than this fraction of the wire radius within the step are
+        constrained by the wall where their free motion takes them (a second query of those points),
+        linearised there, rather than by the wall nearest to where they start.
     """
 
     stiffness_n_per_m: float = 1.0e5
@@ -127,17 +149,22 @@ class PenaltyParams:
     recalibrate_angle_rad: float = 0.02
     activation_margin_frac: float = 0.05
     friction_normal_pass: bool = True
+    reach_factor: float = 1.5
+    reach_passes: int = 3
+    speculative_frac: float = 1.0
 
     def __post_init__(self):
         v = self.stiffness_n_per_m
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise InputError(f"PenaltyParams.stiffness_n_per_m={v!r}: expected a positive number (N/m)")
-        for f in ("damping_ratio", "friction"):
+        for f in ("damping_ratio", "friction", "reach_factor", "speculative_frac"):
             v = getattr(self, f)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"PenaltyParams.{f}={v!r}: expected a number >= 0")
         if not (isinstance(self.recalibrate_every, int) and self.recalibrate_every >= 1):
             raise InputError(f"PenaltyParams.recalibrate_every={self.recalibrate_every!r}: expected an integer >= 1")
+        if not (isinstance(self.reach_passes, int) and self.reach_passes >= 0):
+            raise InputError(f"PenaltyParams.reach_passes={self.reach_passes!r}: expected an integer >= 0")
 
 
 # ----------------------------------------------------------------------------- the wire
@@ -378,8 +405,6 @@ class CollisionMonitor:
         self._slot_starts = np.concatenate([[0], np.nonzero(np.diff(self._point_slot))[0] + 1])
         self._slot_ids = self._point_slot[self._slot_starts]
         self._mine = np.zeros((len(self._wire_bodies), 6))
-        self._prev_pos = None
-        self._prev_time = None
         self._calibrated = False
         self._scratch = mujoco.MjData(model)
         self._servos = _velocity_servos(model)
@@ -394,6 +419,7 @@ class CollisionMonitor:
         self._qmine = np.zeros(model.nv)
         self._active = np.zeros(self.chain.n_points, np.int32)   # pushed last step (stays a candidate)
         self._was_active = np.zeros(self.chain.n_points, np.int32)
+        self._point_root = model.body_rootid[self.chain.point_body]
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
         self._since_cal = 0
 
@@ -613,34 +639,148 @@ class CollisionMonitor:
         evaluated exactly); else after ``mj_step`` (the last step's are used)."""
         P = self._pos_mm
         r = self.chain.radius_mm
-        dt = self._time - self._prev_time if self._prev_pos is not None else 0.0
-        speed_ok = self.mode == "query" and 0.0 < dt <= 1.5 * self.h + 1e-12
-        o = self._kern.classify(P, inv_dt=1.0 / dt if speed_ok else 0.0, active=self._active)
+        free = None
+        if self.mode == "query":
+            self._since_cal += 1
+            if self._needs_calibration():
+                self.calibrate()
+            # every point that can reach the wall within this step enters the solve: the free
+            # velocities (MuJoCo's own forces of this step, no wall) bound each point's motion
+            free = self._free_velocity(fresh)
+            o = self._with_velocity(free[1], lambda: self._kern.classify(P, has_vel=True))
+        else:
+            o = self._kern.classify(P, has_vel=False)
         dist, normal, clearance, pen, walled, finite = (o["dist"], o["normal"], o["clearance"], o["pen"],
                                                         o["walled"], o["finite"])
         branch, segment, arcl, status, region = o["branch"], o["segment"], o["arcl"], o["status"], o["region"]
         applied = np.zeros((self.n_points, 3))
         if self.mode == "query":
-            # candidates (in the kernel): vessel and sheath points penetrating now, close, pushed in
-            # the last step, or about to touch within this step (finite-difference speed)
+            # candidates (in the kernel): vessel and sheath points penetrating now, closer than the
+            # activation margin plus what they can travel within this step, or pushed in the last step
             cand = np.flatnonzero(o["cand"])
-            self._since_cal += 1
-            if self._needs_calibration():
-                self.calibrate()
             self._was_active[:] = self._active
             self._active[:] = 0
             if len(cand):
-                applied[cand] = self._penalty(cand, normal[cand], (dist[cand] + r) * MM, fresh)
+                fast = o["fast"]
+                nc, pc = self._speculative(cand, normal, dist, region, free, fast)
+                applied[cand] = self._penalty(cand, nc, pc, free)
+                # the wall forces move the wire too (a push at one point swings its neighbours):
+                # points that the response itself brings within reach join, and the solve runs again
+                # (the same kernel with the velocities of the response: the rule of the candidates)
+                # (only in a step with fast points: elsewhere the response changes speeds by far less
+                # than the activation margin per step)
+                passes = self.penalty.reach_passes if (fast[cand].any() and self._qmine.any()) else 0
+                for _ in range(passes):
+                    vnew = free[1] + self.h * self._solve(self._qmine)
+                    more = self._with_velocity(vnew, lambda: self._kern.classify(P, has_vel=True, flags_only=True))
+                    more[cand] = False
+                    if not more.any():
+                        break
+                    cand = np.union1d(cand, np.flatnonzero(more))
+                    applied[:] = 0.0
+                    nc, pc = self._speculative(cand, normal, dist, region, free, fast)
+                    applied[cand] = self._penalty(cand, nc, pc, free)
                 self._active[cand] = (applied[cand] != 0.0).any(axis=1)
             else:
                 self._qmine = np.zeros(self.model.nv)
             self._apply(applied)
         self._escaped_now = bool(o["escaped"].any())
-        self._prev_pos, self._prev_time = P, self._time
         return dict(dist=dist, normal=normal, branch=branch, segment=segment, arcl=arcl, status=status,
                     region=region, clearance=clearance, pen=pen, applied=applied, finite=finite, walled=walled)
 
-    def _penalty(self, idx, n, p_m, fresh):
+    def _free_velocity(self, fresh: bool):
+        """This step's generalised force without the monitor's own and the velocity it gives at the
+        end of the step without the wall: ``(qfree (nv,), vfree (nv,))``, SI.
+
+        ``fresh``: between ``mj_step1`` and ``mj_step2`` (exact); else after ``mj_step`` (the last
+        step's forces less the monitor's)."""
+        import mujoco
+
+        m, d, h = self.model, self.data, self.h
+        if fresh:
+            self._clear_forces()
+            mujoco.mj_fwdActuation(m, d)
+            mujoco.mj_fwdAcceleration(m, d)
+            qfree = d.qfrc_smooth.copy()
+        else:
+            qfree = d.qfrc_smooth - self._qmine
+        if self._k_implicit is not None:      # discrete: springs at q + h v' (M_hat holds h^2 K)
+            qfree = qfree - h * self._k_implicit * d.qvel
+        # MuJoCo's own constraints (joint limits; contacts not switched off) act in this step too:
+        # their force of the last step is the estimate
+        qfree = qfree + d.qfrc_constraint
+        return qfree, d.qvel + h * self._solve(qfree)
+
+    def _with_velocity(self, qvel, fn):
+        """``fn()`` while ``data.cvel`` holds the body velocities of the joint velocities ``qvel`` (nv,)
+        at the current poses (MuJoCo's ``mj_comVel`` with ``qvel`` swapped in); then the data's own
+        velocities are restored (``cvel`` / ``cdof_dot`` recomputed from the same inputs, bit for bit)."""
+        import mujoco
+
+        m, d = self.model, self.data
+        keep = d.qvel.copy()
+        d.qvel[:] = qvel
+        mujoco.mj_comVel(m, d)
+        try:
+            return fn()
+        finally:
+            d.qvel[:] = keep
+            mujoco.mj_comVel(m, d)
+
+    def _speculative(self, cand, normal, dist, region, free, fast):
+        """Normals and penetrations (m) of the candidates for the solve: the wall at the current point,
+        or, for points that can move more than ``speculative_frac`` of the wire radius within this
+        step, the wall at the point's free end-of-step position ``q = p + h v_free``, linearised
+        there: ``pen(p') ~ pen(q) + n_q . (p' - q)``, i.e. normal ``n_q`` and current penetration
+        ``pen(q) - n_q . (q - p)``. A fast point then meets the wall it will reach, not the (possibly
+        unrelated, e.g. on the axis of a tube) nearest wall of where it starts."""
+        r = self.chain.radius_mm
+        n = normal[cand].copy()
+        p = (dist[cand] + r) * MM
+        if not fast[cand].any():        # (the classify kernel's flag: free motion > speculative_frac * r)
+            return n, p
+        vel = np.empty((self.n_points, 3))
+        self._with_velocity(free[1], lambda: self._point_velocities(out=vel))
+        step = self.h * vel[cand]                              # mm
+        lim = self.penalty.speculative_frac * r
+        far = (np.einsum("ij,ij->i", step, step) > lim * lim) & (region[cand] != REGION_BEYOND_END)
+        if far.any():
+            Q = self._pos_mm[cand[far]] + step[far]
+            dq, nq = self._wall_at(Q)
+            ok = np.isfinite(dq) & np.isfinite(nq).all(axis=1)
+            k = np.flatnonzero(far)[ok]
+            n[k] = nq[ok]
+            p[k] = (dq[ok] + r - np.einsum("ij,ij->i", nq[ok], step[k])) * MM
+        return n, p
+
+    def _wall_at(self, Q):
+        """Signed distance (mm) and outward normal of the wall at points ``Q`` (k, 3) mm: the
+        query's, or the introducer sheath's cylinder behind the inlet plane (as the classify kernel)."""
+        res = self.query.query(Q, geometry=self.geometry)
+        d, n = res.distance.astype(np.float64), res.normal.astype(np.float64)
+        inl = self.inlet
+        if inl is not None:
+            a = Q @ inl["tangent"] - inl["offset"]
+            s = a < 0.0
+            if s.any():
+                radial = Q[s] - inl["point"] - a[s, None] * inl["tangent"]
+                rho = np.linalg.norm(radial, axis=1)
+                d[s] = rho - inl["radius"]
+                n[s] = radial / np.maximum(rho, 1e-12)[:, None]
+        return d, n
+
+    def _point_velocities(self, *, out) -> None:
+        """Velocities (mm/s) of the wire points from ``data.cvel`` at the current poses, into
+        ``out`` (p, 3) (what the classify kernel computes for its candidate rule)."""
+        d = self.data
+        cv = d.cvel[self.chain.point_body]                     # (p, 6): angular, linear at the tree's com
+        r = self._pos_mm * MM - d.subtree_com[self._point_root]
+        w, v = cv[:, :3], cv[:, 3:]
+        out[:, 0] = (v[:, 0] + w[:, 1] * r[:, 2] - w[:, 2] * r[:, 1]) / MM
+        out[:, 1] = (v[:, 1] + w[:, 2] * r[:, 0] - w[:, 0] * r[:, 2]) / MM
+        out[:, 2] = (v[:, 2] + w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]) / MM
+
+    def _penalty(self, idx, n, p_m, free):
         """Normal forces ``f >= 0`` of the springs ``f = k p' + c v'`` evaluated at the end of the step
         (implicit: ``p' = p + h v'``, ``v' = v_free - h G f``, with ``G`` the normal block of
         ``J M_hat^-1 J^T`` over the candidate points), then capped Coulomb friction (two passes, so
@@ -658,24 +798,11 @@ class CollisionMonitor:
         J = np.zeros((a, 3, nv))
         for i, j in enumerate(idx):
             mujoco.mj_jac(m, d, J[i], None, self._pos_mm[j] * MM, int(self.chain.point_body[j]))
-        # this step's generalised force without the monitor's own
-        if fresh:
-            self._clear_forces()
-            mujoco.mj_fwdActuation(m, d)
-            mujoco.mj_fwdAcceleration(m, d)
-            qfree = d.qfrc_smooth.copy()
-        else:
-            qfree = d.qfrc_smooth - self._qmine
-        if self._k_implicit is not None:      # discrete: springs at q + h v' (M_hat holds h^2 K)
-            qfree = qfree - h * self._k_implicit * d.qvel
-        # MuJoCo's own constraints (joint limits; contacts not switched off) act in this step too:
-        # their force of the last step is the estimate
-        qfree = qfree + d.qfrc_constraint
+        qfree, vfree = free                   # this step's forces without the monitor's own (_free_velocity)
         jn = np.einsum("ai,aiv->av", n, J)
         # G = jn M_hat^-1 jn^T = Y Y^T with Y = D^-1/2 L^-T jn^T (half solves: half the work of mj_solveM)
         Y = np.empty_like(jn)
         mujoco.mj_solveM2(m, self._scratch, Y, jn, self._sqrt_inv_d)
-        vfree = d.qvel + h * self._solve(qfree)
         G = np.empty((a, a))
         mujoco.mju_mulMatMatT(G, Y, Y)
         G = 0.5 * (G + G.T)
@@ -1114,10 +1241,13 @@ class _MonitorKernels:
         self._end_idx = wp.zeros(m, dtype=wp.int32, device=cpu)
         self._n_on = wp.zeros(1, dtype=wp.int32, device=cpu)
         self.end_idx, self.n_on = self._end_idx.numpy(), self._n_on.numpy()
-        self._inv_dt = wp.zeros(1, dtype=wp.float64, device=cpu)
-        self.inv_dt = self._inv_dt.numpy()
-        self._prev = wp.zeros(n, dtype=wp.vec3d, device=cpu)
-        self.prev = self._prev.numpy()
+        self._has_vel = wp.zeros(1, dtype=wp.int32, device=cpu)
+        self.has_vel = self._has_vel.numpy()
+        cvel = wp.array(d.cvel, dtype=wp.float64, device=cpu, copy=False)
+        com = wp.array(d.subtree_com, dtype=wp.vec3d, device=cpu, copy=False)
+        pbody = wp.array(ch.point_body.astype(np.int32), dtype=wp.int32, device=cpu)
+        proot = wp.array(mon._point_root.astype(np.int32), dtype=wp.int32, device=cpu)
+        self._keep += [cvel, com, pbody, proot]
         self._active = wp.array(mon._active, dtype=wp.int32, device=cpu, copy=False)   # the monitor's own
         r = float(ch.radius_mm)
         self.radius = r
@@ -1134,17 +1264,20 @@ class _MonitorKernels:
             K.classify_kernel, dim=n, device=cpu, record_cmd=True,
             inputs=[self._pos, h["distance"], h["normal"], h["branch"], h["segment"], h["arclength"], h["status"],
                     self.lo, has, wp.vec3d(*ip), wp.vec3d(*it), wp.float64(ir), wp.float64(io), *ends,
-                    self._end_idx, self._n_on, wp.float64(r), self._prev, self._inv_dt, wp.float64(mon.h),
-                    wp.float64(near), self._active],
+                    self._end_idx, self._n_on, wp.float64(r), cvel, com, pbody, proot, self._has_vel,
+                    wp.float64(float(mon.penalty.reach_factor) * mon.h), wp.float64(mon.h),
+                    wp.float64(float(mon.penalty.speculative_frac) * r), wp.float64(near), self._active],
             outputs=[self._out[k] for k in out]))
 
     def points(self) -> None:
         """The wire points of the current poses into the query's input and :attr:`pos_mm`."""
         self.cmd_points()
 
-    def classify(self, P, *, inv_dt: float, active) -> dict:
+    def classify(self, P, *, has_vel: bool, flags_only: bool = False):
         """Classify this step's points (after the query ran); returns copies (the arrays own
-        their memory) and the flags as bool arrays. ``P``: this step's :attr:`pos_mm` copy."""
+        their memory) and the flags as bool arrays. ``P``: this step's :attr:`pos_mm` copy;
+        ``has_vel``: ``data.cvel`` holds the body velocities of this step's free joint velocities.
+        ``flags_only``: return only the candidate flags (a bool copy), for a re-check of the rule."""
         ne = len(self._end_r)
         if ne:
             # open ends within reach of the wire's bounding box (a whole-brain tree has ~80)
@@ -1153,13 +1286,14 @@ class _MonitorKernels:
             e = np.flatnonzero((gap * gap).sum(axis=1) <= (self._end_r + self.radius) ** 2)
             self.end_idx[:len(e)] = e
             self.n_on[0] = len(e)
-        self.inv_dt[0] = inv_dt
+        self.has_vel[0] = 1 if has_vel else 0
         self.cmd_classify()
+        if flags_only:
+            return (self.out["flags"] & 4) != 0
         o = {k: a.copy() for k, a in self.out.items() if k != "flags"}
         f = self.out["flags"]
         o["walled"], o["finite"] = (f & 1) != 0, (f & 2) != 0
-        o["cand"], o["escaped"] = (f & 4) != 0, (f & 8) != 0
-        self.prev[:] = P
+        o["cand"], o["escaped"], o["fast"] = (f & 4) != 0, (f & 8) != 0, (f & 16) != 0
         return o
 
 
