@@ -13,7 +13,7 @@ not kept), do not get it in. A more sharply shaped tip (a wire option of ``scene
 Known limit (``test_thin_wire_stays_inside_at_a_65_degree_side_branch``, strict xfail): with the
 0.014" preset at the scene's 1 ms step, from about step 1150 the tip's last bending joints swing
 back and forth while the tip is held about 8 mm into the side branch; tip points move 0.2-1.5 mm
-per step and at step 1227 (1302 before this change) a point near the joint is pushed
+per step and at step 1257 (1302 before this change) a point near the joint is pushed
 about 0.4 mm through the side branch's wall. Native mode (MuJoCo's own contacts) escapes there too
 (step 1477), and at a 0.5 ms step the same query-mode run stays inside for 5000 steps (max
 penetration 0.016 mm; ``test_thin_wire_at_half_the_step_stays_inside``): a step-size limit of the
@@ -88,7 +88,7 @@ def side65_thin(tmp_path_factory):
 
 @pytest.mark.xfail(strict=True, reason="0.014-inch wire at 1 ms steps: the tip's joints swing in contact near the "
                                        "joint and a point is pushed through the side branch's wall at step "
-                                       "~1227 (native mode too); inside at 0.5 ms; see the module docstring")
+                                       "~1257 (native mode too); inside at 0.5 ms; see the module docstring")
 def test_thin_wire_stays_inside_at_a_65_degree_side_branch(side65_thin):
     """The 0.014" wire in query mode through the 65-degree side branch at the scene's step: no
     escape and no excursion beyond the wire radius (the issue-6 bar)."""

@@ -122,23 +122,24 @@ def classify_kernel(
     pe = wp.float64(0.0)
     if walled and finite:
         pe = wp.max(wp.float64(0.0), -cl)
-    # a point can move by at most about h |v| within the step (|v|, not only its normal part: the
-    # normal turns along a curved wall and the step is nonlinear in the joint angles)
+    # how far a point closes its gap within the step (its free velocity's normal part; sliding along a
+    # curved wall closes it by (h v)^2 / 2R only, which matters for fast points, candidates anyway:
+    # their wall is looked up where their free motion ends)
     reach = wp.float64(0.0)
     fast = False
     if has_vel[0] != 0:
         b = point_body[i]
         w = wp.vec3d(cvel[b, 0], cvel[b, 1], cvel[b, 2])
         v = wp.vec3d(cvel[b, 3], cvel[b, 4], cvel[b, 5]) + wp.cross(w, P * wp.float64(0.001) - subtree_com[point_root[i]])
-        spd = wp.length(v) * wp.float64(1000.0)
-        reach = reach_s * spd
-        fast = h_s * spd > fast_mm
+        v = v * wp.float64(1000.0)
+        reach = reach_s * wp.max(wp.dot(v, nrm), wp.float64(0.0))
+        fast = h_s * wp.length(v) > fast_mm
     f = int(0)
     if walled:
         f = f | 1
     if finite:
         f = f | 2
-    if walled and finite and (cl < near_mm + reach or active[i] != 0):
+    if walled and finite and (cl < near_mm + reach or active[i] != 0 or fast):
         f = f | 4
     if walled and finite and d > radius:
         f = f | 8

@@ -59,11 +59,12 @@ Coulomb friction is capped so that it never reverses the sliding velocity within
 Which points enter the solve: those touching or pushed in the last step, and every point that can
 reach the wall within this step, judged from its velocity at the end of the step without the wall
 (``v_free``: this step's forces, so a buckled wire that snaps is seen before it moves, not a step
-late), ``clearance < margin + reach_factor h |v_free|``; after the solve, points that the response
-itself brings within reach join and it runs again (``reach_passes``, in steps with fast points). A point whose free motion
-within the step is longer than ``speculative_frac`` wire radii is constrained by the wall where
-that motion takes it (queried there, linearised about that point), not by the nearest wall of its
-start: on a tube's axis that normal is arbitrary, and a 1 mm snap would meet the wall sideways.
+late), ``clearance < margin + reach_factor h max(0, n . v_free)``, and every fast point: one whose
+free motion within the step is longer than ``speculative_frac`` wire radii. A fast point is
+constrained by the wall where that motion takes it (queried there, linearised about that point),
+not by the nearest wall of its start: on a tube's axis that normal is arbitrary, and a 1 mm snap
+would meet the wall sideways. In steps with fast points, points that the response itself brings
+within reach join after the solve and it runs again (``reach_passes``).
 
 In a user's own loop::
 
@@ -128,10 +129,12 @@ class PenaltyParams:
         pushed in the last step, and points whose speed would close the gap within the step enter
         the implicit solve; the solve itself decides which of them push (``f > 0``).
     reach_factor : float
-        A point also enters the solve when its clearance is below ``reach_factor * h * |v|``, with
-        ``v`` its velocity at the end of this step without the wall (from MuJoCo's own forces of
-        this step, so a buckled wire that snaps within one step is seen before it moves); above 1
-        for the step's nonlinearity in the joint angles and the wall's curvature.
+        A point also enters the solve when its clearance is below ``reach_factor * h * max(0, n.v)``,
+        with ``v`` its velocity at the end of this step without the wall (from MuJoCo's own forces
+        of this step, so a buckled wire that snaps within one step is seen before it moves); above
+        1 for the step's nonlinearity in the joint angles. Fast points (``speculative_frac``) always
+        enter (sliding along a curved wall closes the gap by ``(h v)^2 / 2R``, which matters only
+        for them).
     reach_passes : int
         In a step with fast candidates (free motion over ``speculative_frac`` radii), points that the
         wall forces themselves bring within reach (velocities with the response) join after the
