@@ -319,6 +319,40 @@ def crease_candidate(p: wp.vec3, x0: wp.vec3, i: int, j: int, tol: float, comple
 
 
 @wp.func
+def prim_arclength(q: wp.vec3, j: int, prim_p0: wp.array(dtype=wp.vec3), prim_w: wp.array(dtype=wp.vec3),
+                   prim_s: wp.array(dtype=wp.vec2)):
+    """Arc length along the branch (local units) of the point of primitive j's axis nearest q."""
+    t = wp.clamp(wp.dot(q - prim_p0[j], prim_w[j]), 0.0, 1.0)
+    s01 = prim_s[j]
+    return s01[0] + t * (s01[1] - s01[0])
+
+
+@wp.func
+def write_mesh_answer(tid: int, d: float, c: wp.vec3, n: wp.vec3, fidx: int, out_scale: float, out_shift: wp.vec3,
+                      face_branch: wp.array(dtype=wp.int32), face_prim: wp.array(dtype=wp.int32),
+                      prim_p0: wp.array(dtype=wp.vec3), prim_w: wp.array(dtype=wp.vec3),
+                      prim_s: wp.array(dtype=wp.vec2), prim_segment: wp.array(dtype=wp.int32),
+                      distance: wp.array(dtype=wp.float32), closest: wp.array(dtype=wp.vec3),
+                      normal: wp.array(dtype=wp.vec3), branch: wp.array(dtype=wp.int32),
+                      segment: wp.array(dtype=wp.int32), face: wp.array(dtype=wp.int32),
+                      arclength: wp.array(dtype=wp.float32), status: wp.array(dtype=wp.int32)):
+    """One exact mesh answer: signed distance d, closest point c (local), normal n, face fidx."""
+    distance[tid] = d * out_scale
+    closest[tid] = (c + out_shift) * out_scale
+    normal[tid] = n
+    face[tid] = fidx
+    status[tid] = STATUS_EXACT
+    branch[tid] = face_branch[fidx]
+    j = face_prim[fidx]
+    if j >= 0:
+        segment[tid] = prim_segment[j]
+        arclength[tid] = prim_arclength(c, j, prim_p0, prim_w, prim_s) * out_scale
+    else:
+        segment[tid] = -1
+        arclength[tid] = wp.nan
+
+
+@wp.func
 def nan3():
     return wp.vec3(wp.nan, wp.nan, wp.nan)
 
@@ -619,9 +653,7 @@ def capsule_query_kernel(
     if res_j >= 0:
         branch[tid] = prim_branch[res_j]
         segment[tid] = prim_segment[res_j]
-        t = wp.clamp(wp.dot(res_q - prim_p0[res_j], prim_w[res_j]), 0.0, 1.0)
-        s01 = prim_s[res_j]
-        arclength[tid] = (s01[0] + t * (s01[1] - s01[0])) * out_scale
+        arclength[tid] = prim_arclength(res_q, res_j, prim_p0, prim_w, prim_s) * out_scale
     else:
         branch[tid] = -1
         segment[tid] = -1
@@ -763,21 +795,8 @@ def mesh_query_kernel(
     n = wp.mesh_eval_face_normal(mesh_id, fidx)
     if dl > tol:
         n = dv / d
-    distance[tid] = d * out_scale
-    closest[tid] = (c + out_shift) * out_scale
-    normal[tid] = n
-    face[tid] = fidx
-    status[tid] = STATUS_EXACT
-    branch[tid] = face_branch[fidx]
-    j = face_prim[fidx]
-    if j >= 0:
-        segment[tid] = prim_segment[j]
-        t = wp.clamp(wp.dot(c - prim_p0[j], prim_w[j]), 0.0, 1.0)
-        s01 = prim_s[j]
-        arclength[tid] = (s01[0] + t * (s01[1] - s01[0])) * out_scale
-    else:
-        segment[tid] = -1
-        arclength[tid] = wp.nan
+    write_mesh_answer(tid, d, c, n, fidx, out_scale, out_shift, face_branch, face_prim, prim_p0, prim_w, prim_s, prim_segment,
+                      distance, closest, normal, branch, segment, face, arclength, status)
 
 
 @wp.kernel
@@ -1060,9 +1079,7 @@ def capsule_band_kernel(
         status[tid] = STATUS_EXACT
         branch[tid] = prim_branch[jmin]
         segment[tid] = prim_segment[jmin]
-        t = wp.clamp(wp.dot(qs - prim_p0[jmin], prim_w[jmin]), 0.0, 1.0)
-        s01 = prim_s[jmin]
-        arclength[tid] = (s01[0] + t * (s01[1] - s01[0])) * out_scale
+        arclength[tid] = prim_arclength(qs, jmin, prim_p0, prim_w, prim_s) * out_scale
     else:
         slot = wp.atomic_add(pend_count, chunk, 1)
         pend_list[pend_base + slot] = tid
@@ -1185,21 +1202,8 @@ def mesh_band_kernel(
     n = fn
     if best > tol:
         n = dv / d
-    distance[tid] = d * out_scale
-    closest[tid] = (bq + out_shift) * out_scale
-    normal[tid] = n
-    face[tid] = bf
-    status[tid] = STATUS_EXACT
-    branch[tid] = face_branch[bf]
-    j = face_prim[bf]
-    if j >= 0:
-        segment[tid] = prim_segment[j]
-        t = wp.clamp(wp.dot(bq - prim_p0[j], prim_w[j]), 0.0, 1.0)
-        s01 = prim_s[j]
-        arclength[tid] = (s01[0] + t * (s01[1] - s01[0])) * out_scale
-    else:
-        segment[tid] = -1
-        arclength[tid] = wp.nan
+    write_mesh_answer(tid, d, bq, n, bf, out_scale, out_shift, face_branch, face_prim, prim_p0, prim_w, prim_s, prim_segment,
+                      distance, closest, normal, branch, segment, face, arclength, status)
 
 
 @wp.func
