@@ -453,7 +453,7 @@ def _template_has_room(tp, chains) -> bool:
     for (ci, side), di in zip(tp["sides"], tp["d"]):
         ch = chains[ci]
         other = ch.d1 if side == 0 else ch.d0
-        if (ch.end if side == 0 else ch.start) == (ch.start if side == 0 else ch.end):
+        if ch.start == ch.end:  # a loop through this joint: both of its ends are here
             return False
         r = float(ch.curve.radius(0.5 * ch.curve.length))
         if di + other > ch.curve.length - 0.25 * r:

@@ -453,15 +453,9 @@ def test_vmtk_aorta_isosurface_and_centerlines(aorta):
 
 def _area_samples(verts, faces, n, seed=0):
     """Points spread uniformly by area over a triangle mesh (the MESH tool's convention)."""
-    rng = np.random.default_rng(seed)
-    t = verts[faces]
-    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    k = rng.choice(len(faces), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    t = t[k]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), k
+    import trimesh
+
+    return trimesh.sample.sample_surface(trimesh.Trimesh(verts, faces, process=False), n, seed=seed)
 
 
 @pytest.mark.slow
