@@ -396,6 +396,27 @@ def _solve_offsets(sides, chains, K, params: TilingParams, samples: int = 160):
     return d, ok
 
 
+def _lies_inside(ch: _Chain, others: list) -> bool:
+    """Whether the whole centerline of chain ``ch`` lies inside the tubes of ``others``
+    (sampled at a quarter of the thinnest radius; a point is inside a tube when it is
+    within the local radius of one of its centerline samples, plus half a sample step)."""
+    def samples(c):
+        rmin = float(np.min(c.radius(np.linspace(0.0, c.length, 33))))
+        n = int(np.clip(np.ceil(c.length / max(0.25 * rmin, 1e-9)), 8, 2000)) + 1
+        u = np.linspace(0.0, c.length, n)
+        return c.position(u), c.radius(u), c.length / (n - 1)
+
+    P, _, _ = samples(ch.curve)
+    best = np.full(len(P), np.inf)
+    for o in others:
+        Q, R, h = samples(o.curve)
+        for i0 in range(0, len(Q), 512):
+            q, rr = Q[i0:i0 + 512], R[i0:i0 + 512]
+            dist = np.linalg.norm(P[:, None, :] - q[None, :, :], axis=2) - rr[None, :] - 0.5 * h
+            best = np.minimum(best, dist.min(axis=1))
+    return bool(np.all(best <= 0.0))
+
+
 def _solve_template(sides, chains, K, samples: int = 160):
     """Offsets and bifurcation frame for a three-branch joint tiled by the fixed template.
 
@@ -776,16 +797,23 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
         for cid in bad:
             if cid not in current_clusters():
                 continue
-            # leaf branches that cannot get out of the other vessels at the joint lie
-            # inside them: they add nothing to the surface and are left out (reported)
-            for ci, side in current_clusters()[cid]:
+            # leaf branches that cannot get out of the other vessels at the joint and whose
+            # centerline lies inside them add nothing to the surface: they are left out
+            # (reported). A leaf that only crowds the others (two daughters a few degrees
+            # apart, a wide trunk beside a thin fold-back) is kept: the funnel patches it.
+            # Thinnest first, so of two leaves inside each other the wider one stays.
+            here = current_clusters()[cid]
+            for ci, side in sorted(here, key=lambda s: float(np.mean(chains[s[0]].curve.radius(
+                    np.linspace(0.0, chains[s[0]].curve.length, 9))))):
                 ch = chains[ci]
                 far = ch.end if side == 0 else ch.start
                 d_side = ch.d0 if side == 0 else ch.d1
                 if far not in cparent and not ch.closed and d_side >= 0.95 * ch.curve.length - 1e-9:
-                    contracted.add(ci)
-                    swallowed.add(ci)
-                    changed = True
+                    others = [chains[cj] for cj, _ in here if cj != ci and cj not in swallowed]
+                    if others and _lies_inside(ch, others):
+                        contracted.add(ci)
+                        swallowed.add(ci)
+                        changed = True
             if cid not in current_clusters():
                 continue
             cand = sorted((chains[ci].curve.length, ci) for ci, _ in current_clusters()[cid]
@@ -802,14 +830,14 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
     live = current_clusters()
     templ = {cid: tp for cid, tp in templ.items() if cid in live and tuple(live[cid]) == tp["sides"]}
     for ci, ch in enumerate(chains):
-        if ci in contracted or ch.closed or ch.start not in cparent or ch.end not in cparent:
+        if ci in contracted or ch.closed or (ch.start not in cparent and ch.end not in cparent):
             continue
         r = float(ch.curve.radius(0.5 * ch.curve.length))
         room = ch.curve.length - 0.2 * r
         if ch.d0 + ch.d1 > room:
             f = max(room, 0.1 * ch.curve.length) / (ch.d0 + ch.d1)
             ch.d0, ch.d1 = ch.d0 * f, ch.d1 * f
-            fallback |= {cfind(ch.start), cfind(ch.end)}
+            fallback |= {cfind(n) for n in (ch.start, ch.end) if n in cparent}
     info["funnel_joints"] = len(fallback)
     info["swallowed_branches"] = sorted(int(p.branch) for ci in swallowed for p in chains[ci].pieces)
     for n, g in win.items():
