@@ -825,9 +825,13 @@ def zero_level_surface(phi: np.ndarray, volume, *, level: float = 0.0):
     hi = np.minimum(hi + 1, f.shape)
     sub = f[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     padded = np.pad(sub, 1, mode="constant", constant_values=big)
-    # a corner exactly on the level makes zero-area triangles (and cracks once they are
-    # dropped): move such corners off it by a negligible amount (outside)
-    padded[padded == level] = np.float32(level + 1e-6)
+    # a corner on the level makes zero-area triangles (and cracks once they are dropped), and
+    # one within float32 noise of it puts the vertices of its edges a few 1e-6 mm from the
+    # corner and from each other, which merge in a float32 STL (edges with 4 faces): move
+    # corners within 1e-3 voxel of the level to 1e-3 voxel from it, on their own side
+    eps = np.float32(1e-3 * float(np.min(volume.spacing_zyx)))
+    near = np.abs(padded - np.float32(level)) < eps
+    padded[near] = np.where(padded[near] < level, np.float32(level) - eps, np.float32(level) + eps)
     # (skimage's ``mask`` argument leaves cracks here, so every cube of the box is visited)
     verts, faces, _n, _v = marching_cubes(padded, level=level, allow_degenerate=False)
     idx_zyx = verts + (lo - 1)[None, :]

@@ -92,3 +92,36 @@ def test_only_the_thinner_of_two_leaves_inside_each_other_is_dropped():
     _assert_valid(s, s.graph)
     assert s.report["tiling"]["swallowed_branches"] in ([], [b1])
     assert _centerline_outside(s, s.graph) == []
+
+
+# ---------------------------------------------------------------- S0 iso-surface
+def _stl_edge_counts(vertices, faces):
+    """Edge face counts once the vertices are rounded to float32 and merged (as an STL reader does)."""
+    v32 = np.asarray(vertices, np.float32)
+    _, inv = np.unique(v32, axis=0, return_inverse=True)
+    f = inv.reshape(-1)[np.asarray(faces)]
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    return np.unique(e, axis=0, return_counts=True)[1]
+
+
+def test_isosurface_stays_manifold_when_phi_nearly_touches_zero_at_grid_nodes():
+    """A 0.5 mm resampled aorta crop had level-set values of 1.5e-6 mm at grid nodes: marching
+    cubes put three vertices within 1e-5 mm of the node, which collapse in the float32 STL, and
+    isosurface.stl had edges with 4 and 6 faces. Values within 1e-3 voxel of the level are now
+    moved off it (keeping their side)."""
+    from recon.levelset import zero_level_surface
+    from recon.volume import Volume
+
+    h = 0.5
+    z, y, x = np.mgrid[0:24, 0:24, 0:24] * h
+    origin = np.array([-286.0, -238.0, 35.0])  # far from 0: float32 spacing ~3e-5 mm there
+    c = 5.75
+    phi = (np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2) - 3.9).astype(np.float32)
+    rng = np.random.default_rng(0)
+    near = np.argwhere(np.abs(phi) < 0.2)
+    pick = near[rng.choice(len(near), 40, replace=False)]
+    phi[tuple(pick.T)] = rng.choice([-1.0, 1.0], 40) * rng.uniform(1e-7, 2e-6, 40)
+    vol = Volume(np.zeros_like(phi), spacing=(h, h, h), origin=origin)
+    v, f = zero_level_surface(phi, vol)
+    counts = _stl_edge_counts(v, f)
+    assert np.all(counts == 2), np.unique(counts, return_counts=True)
