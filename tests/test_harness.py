@@ -342,6 +342,30 @@ def test_aorta_reaches_each_iliac(aorta, mode, target):
     _check_run(run_scenario(aorta, target=target, mode=mode, steps=5000), f"aorta end {target} {mode}")
 
 
+@pytest.fixture(scope="session")
+def aorta_sideways_gravity(scenes_dir, shared_data):
+    """The aorta with gravity across the inlet (+y: a supine patient in LPS coordinates)."""
+    from recon.graph_io import read_graph
+    from scenes.build import SceneParams, build_scene
+    from scenes.mjcf import SceneOptions
+
+    d = scenes_dir / "aorta_gravity_y"
+    d.mkdir()
+    build_scene(read_graph(shared_data / "vmtk-aorta" / "aorta-centerline.vtp"), None, d, formats=("mjcf",),
+                wire="0.035", params=SceneParams(options=SceneOptions(gravity_m_s2=(0.0, 9.81, 0.0))))
+    return load_scene(d)
+
+
+def test_tip_swinging_back_behind_the_inlet_stays_in_the_vessel(aorta_sideways_gravity):
+    """With gravity across the inlet, the shaped tip turned toward iliac end 3 leaves the sheath and
+    swings back behind the inlet plane beside it, where the aorta is wider than the sheath: the
+    monitor used to take only the sheath's cylinder there and flagged an escape of 0.63 mm at step
+    302 (query mode). Behind the plane the lumen is the union of the sheath and the vessel."""
+    for mode in ("query", "native"):
+        _check_run(run_scenario(aorta_sideways_gravity, target=3, mode=mode, steps=5000),
+                   f"aorta end 3 {mode}, gravity +y")
+
+
 def test_deterministic_for_a_seed(yscene):
     a = run_scenario(yscene, target=2, mode="query", steps=700, seed=7, drive=FAST)
     b = run_scenario(yscene, target=2, mode="query", steps=700, seed=7, drive=FAST)

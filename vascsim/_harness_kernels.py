@@ -98,13 +98,18 @@ def classify_kernel(
         if a < wp.float64(0.0):
             radial = P - inlet_point - a * inlet_tangent
             rho = wp.length(radial)
-            reg = 1
-            d = rho - inlet_radius
-            nrm = radial / wp.max(rho, wp.float64(1e-12))
-            br = wp.int64(-1)
-            sg = wp.int64(-1)
-            al = wp.float64(wp.nan)
-            stt = -1
+            dc = rho - inlet_radius
+            # behind the inlet plane the lumen is the union of the sheath and the vessel: a point
+            # still inside the vessel's own lumen there (where the vessel is wider than the sheath,
+            # or leaves the inlet at an angle) is in the vessel, not outside the sheath
+            if not (d <= dc):
+                reg = 1
+                d = dc
+                nrm = radial / wp.max(rho, wp.float64(1e-12))
+                br = wp.int64(-1)
+                sg = wp.int64(-1)
+                al = wp.float64(wp.nan)
+                stt = -1
     if reg == 0:
         for k in range(n_on[0]):
             e = end_idx[k]

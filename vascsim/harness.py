@@ -25,13 +25,15 @@ Definitions (per wire point ``i``, axis point of the wire, wire radius ``r``; mm
 
 * ``distance``: signed distance of the axis point to the vessel wall, negative inside the lumen
   (the query's answer; the introducer sheath before the inlet is a straight cylinder of the inlet
-  radius, answered analytically);
+  radius, answered analytically; behind the inlet plane the lumen is the union of that cylinder
+  and the vessel's own lumen, so a tip that has left the sheath and swings back behind the plane
+  beside it, where the vessel is wider than the sheath, is still in the vessel);
 * ``clearance = -distance - r``: gap between the wire surface and the wall, negative when the
   wire sinks into the wall; ``penetration = max(0, -clearance)``;
 * the wire has *escaped* when a point is outside the wall by more than its radius
   (``distance > r``);
-* ``region``: :data:`REGION_VESSEL`, :data:`REGION_SHEATH` (behind the inlet plane, i.e. not yet
-  in the vessel) or :data:`REGION_BEYOND_END` (past an open vessel end: no wall there, no force,
+* ``region``: :data:`REGION_VESSEL`, :data:`REGION_SHEATH` (behind the inlet plane and inside
+  the sheath rather than the vessel, i.e. not yet in the vessel) or :data:`REGION_BEYOND_END` (past an open vessel end: no wall there, no force,
   no escape).
 
 Timing: :meth:`CollisionMonitor.step` splits ``mj_step`` into ``mj_step1``/``mj_step2`` so the
@@ -764,12 +766,13 @@ class CollisionMonitor:
         inl = self.inlet
         if inl is not None:
             a = Q @ inl["tangent"] - inl["offset"]
-            s = a < 0.0
+            radial = Q - inl["point"] - a[:, None] * inl["tangent"]
+            rho = np.linalg.norm(radial, axis=1)
+            dc = rho - inl["radius"]
+            s = (a < 0.0) & ~(d <= dc)          # the union of the sheath and the vessel (as the kernel)
             if s.any():
-                radial = Q[s] - inl["point"] - a[s, None] * inl["tangent"]
-                rho = np.linalg.norm(radial, axis=1)
-                d[s] = rho - inl["radius"]
-                n[s] = radial / np.maximum(rho, 1e-12)[:, None]
+                d[s] = dc[s]
+                n[s] = radial[s] / np.maximum(rho[s], 1e-12)[:, None]
         return d, n
 
     def _point_velocities(self, *, out) -> None:
