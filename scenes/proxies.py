@@ -16,7 +16,11 @@ Two kinds of proxy come out of the cross-sections of each branch (``s``, ``cente
   lumen from outside at both cross-sections; consecutive segments share their ring points, so
   every ring angle is one continuous chain of capsules. ``K`` is the smallest count that keeps
   the *inner envelope* (how far a point can get past the lumen wall between two neighbouring
-  capsules) under ``envelope_frac * r``; such a ring is closed (neighbours overlap). Where a
+  capsules) under ``envelope_frac * r``, and that keeps the axis of the thinnest instrument
+  resting in the seam between two capsules within ``instrument_excursion_frac`` of its own
+  radius past the lumen wall (in wide vessels a thin wire sinks deeper into the seams than
+  ``envelope_frac * r`` says: a 0.014" wire in a 7.6 mm aorta needs 21 capsules, not 14); such a
+  ring is closed (neighbours overlap). Where a
   branch ends at a node shared with other branches, a dome of meridian capsules closes it. Then
   every wall capsule is cut (sampled along its axis every ``trim_spacing_frac * w``) wherever it
   reaches more than ``entrance_tol_frac * r_other`` into another branch's lumen: this opens the
@@ -80,6 +84,12 @@ class ProxyParams:
     envelope_frac : float
         Largest inner-envelope error of a ring, as a fraction of the lumen radius; sets the ring
         count (0.1 gives 11 capsules per ring with ``wall_radius_frac`` 1.0, 14 with 0.5).
+    instrument_excursion_frac : float
+        Largest distance the axis of the thinnest instrument may get past the lumen wall when
+        it rests in the seam between two ring capsules, as a fraction of its radius (the harness
+        calls a wire whose axis is more than one radius outside the lumen escaped; the rest of the
+        radius is left to MuJoCo's soft contacts). Raises the ring count where ``envelope_frac``
+        alone would let a thin instrument sink deeper.
     ring_min, ring_max : int
         Bounds on the ring count.
     dome_segments : int
@@ -99,6 +109,7 @@ class ProxyParams:
     wall_radius_frac: float = 0.5
     wall_radius_min_mm: float = 0.05
     envelope_frac: float = 0.10
+    instrument_excursion_frac: float = 0.5
     ring_min: int = 8
     ring_max: int = 48
     dome_segments: int = 4
@@ -114,7 +125,7 @@ class ProxyParams:
             raise InputError(f"wall_merge_tol_frac={self.wall_merge_tol_frac!r}: expected a positive fraction or None")
         if self.merge_tol_mm is not None and not self.merge_tol_mm > 0:
             raise InputError(f"merge_tol_mm={self.merge_tol_mm!r}: expected a positive length in mm or None")
-        for name in ("wall_radius_frac", "envelope_frac", "trim_spacing_frac"):
+        for name in ("wall_radius_frac", "envelope_frac", "instrument_excursion_frac", "trim_spacing_frac"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"{name}={v!r}: expected a positive number")
@@ -547,11 +558,14 @@ def ring_points(sections, i, w, K):
     return c + (float(np.asarray(sections.radii)[i]) + w) * d
 
 
-def _ring_count(r, w, params):
-    """Smallest K whose inner envelope is within ``envelope_frac * r`` for every (r, w)."""
+def _ring_count(r, w, params, probe=0.0):
+    """Smallest K whose inner envelope is within ``envelope_frac * r`` for every (r, w) and keeps
+    the axis of an instrument of radius ``probe`` within ``instrument_excursion_frac * probe``
+    past the lumen wall (``envelope_probe - probe``)."""
     for K in range(params.ring_min, params.ring_max + 1):
-        _, env, _ = ring_metrics(r, w, K)
-        if np.all(env <= params.envelope_frac * r + 1e-12):
+        _, env, env_a = ring_metrics(r, w, K, probe)
+        if (np.all(env <= params.envelope_frac * r + 1e-12)
+                and np.all(env_a - probe <= params.instrument_excursion_frac * probe + 1e-12)):
             return K
     return params.ring_max
 
@@ -620,7 +634,8 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
     WallProxies with ``report`` keys ``count``, ``count_before_cut``, ``ring_count`` (min/max),
     ``ring_gap_max_mm`` (analytic, <= 0 closed), ``junction_gap_max_mm`` (sampled),
     ``gap_max_mm``, ``gap_below_instrument`` (bool), ``envelope_error_max_mm``,
-    ``envelope_error_instrument_mm``, ``entrance_intrusion_max_mm``, ``entrance_tol_max_mm``,
+    ``envelope_error_instrument_mm``, ``instrument_axis_excursion_max_mm`` (how far the
+    thinnest instrument's axis can get past the lumen wall in a ring seam), ``entrance_intrusion_max_mm``, ``entrance_tol_max_mm``,
     ``own_intrusion_max_mm``.
     """
     if not (np.isfinite(thinnest_instrument_mm) and thinnest_instrument_mm > 0):
@@ -661,7 +676,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
         segs = lumen.sec0[sel]          # provenance: cross-section index where the run starts
         s0, s1 = lumen.s0[sel], lumen.s1[sel]
         w = np.maximum(params.wall_radius_frac * np.minimum(r[ia], r[ib]), params.wall_radius_min_mm)
-        K = _ring_count(np.concatenate([r[ia], r[ib]]), np.concatenate([w, w]), params)
+        K = _ring_count(np.concatenate([r[ia], r[ib]]), np.concatenate([w, w]), params, probe)
         ring_count[bid] = K
         th = 2.0 * math.pi * np.arange(K) / K
         cos, sin = np.cos(th), np.sin(th)
@@ -716,6 +731,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
     report["ring_gap_max_mm"] = float(gaps.max())
     report["envelope_error_max_mm"] = float(env.max())
     report["envelope_error_instrument_mm"] = float(env_a.max())
+    report["instrument_axis_excursion_max_mm"] = float(env_a.max() - probe)
     report.update(cut_report)
     wp = WallProxies(pieces["p0"], pieces["p1"], pieces["radius"], pieces["branch"], pieces["segment"],
                      pieces["ring"], pieces["piece"], pieces["kind"], pieces["level"], ring_count, report)

@@ -115,6 +115,32 @@ def test_straight_tube_rings_are_closed_and_tangent_to_the_lumen():
     assert first_hit - 2.0 == pytest.approx(float(env), abs=2e-4)   # ray step 1e-4 mm
 
 
+def test_ring_count_keeps_a_thin_wire_out_of_the_seams_of_a_wide_vessel():
+    """A 0.014" wire (radius 0.178 mm) in a 7.6 mm aorta: 14 capsules meet envelope_frac, but the
+    wire's axis could rest 0.45 mm past the lumen wall in a seam (more than its radius: an escape
+    for the harness). The ring count rises until the axis stays within half a radius; a 0.035"
+    wire keeps the 14."""
+    g = straight_tube(radius=7.6)
+    sec = centerline_sections(g)
+    lp = lumen_proxies(sec)
+    params = ProxyParams()
+    w = params.wall_radius_frac * 7.6
+    counts = {}
+    for instr in (0.3556, 0.889):
+        wp = wall_proxies(sec, g, lp, thinnest_instrument_mm=instr, params=params, measure_gaps=False)
+        K, a = wp.ring_count[0], 0.5 * instr
+        _, env, env_a = ring_metrics(7.6, w, K, a)
+        assert env <= params.envelope_frac * 7.6 + 1e-12
+        assert env_a - a <= params.instrument_excursion_frac * a + 1e-12
+        assert wp.report["instrument_axis_excursion_max_mm"] == pytest.approx(env_a - a, abs=1e-9)
+        _, env_p, env_ap = ring_metrics(7.6, w, K - 1, a)          # K is the smallest that meets both
+        assert env_p > params.envelope_frac * 7.6 or env_ap - a > params.instrument_excursion_frac * a
+        counts[instr] = K
+    _, _, thin_at_14 = ring_metrics(7.6, w, 14, 0.178)
+    assert thin_at_14 - 0.178 > 0.178                      # what 14 capsules would allow
+    assert counts[0.889] == 14 and counts[0.3556] == 21
+
+
 def _max_penetration_into_other_lumens(wp, lp, samples=41):
     t = np.linspace(0, 1, samples)
     worst = 0.0
