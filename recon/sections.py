@@ -127,9 +127,20 @@ class Curve:
         from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 
         mode = "wrap" if self.closed else "nearest"
+        # A loop shorter than ~2 pi c r (an open chain whose ends nearly meet, a small ring)
+        # can never meet the limit: each pass pulls it toward its chord, its samples bunch up
+        # and the kernel (r / sample step) grows without bound (a reconstructed skeleton of
+        # 18 mm, ends 1.3 mm apart, r 2 mm: a 14.6 PiB kernel). Bend limiting shortens real
+        # centerlines by a few per cent (BraVa: at most 5.6 %), so a pass that would take the
+        # curve below max_shrink of its length is not applied, and the kernel is kept below
+        # twice the curve's sample count.
+        max_shrink = 0.85
+        length0 = self.length
         for _ in range(passes):
             h = float(np.median(np.diff(self.s)))
-            sig = max(float(np.mean(self.r)) / h, 0.5)
+            if not h > 0.0:
+                break
+            sig = min(max(float(np.mean(self.r)) / h, 0.5), 2.0 * len(self.s))
             t = self._tangents_at_samples()
             ds = np.maximum(np.gradient(self.s), 1e-12)
             k = np.linalg.norm(np.gradient(t, axis=0), axis=1) / ds
@@ -144,13 +155,16 @@ class Curve:
             if not self.closed:
                 w[0] = w[-1] = 0.0
             g = gaussian_filter1d(self.p, sig, axis=0, mode=mode)
-            self.p = self.p + w[:, None] * (g - self.p)
-            seg = np.linalg.norm(np.diff(self.p, axis=0), axis=1)
-            self.s = np.concatenate([[0.0], np.cumsum(seg)])
+            p_new = self.p + w[:, None] * (g - self.p)
+            seg = np.linalg.norm(np.diff(p_new, axis=0), axis=1)
+            s_new = np.concatenate([[0.0], np.cumsum(seg)])
             if self.closed:
-                self.length = float(self.s[-1] + np.linalg.norm(self.p[0] - self.p[-1]))
+                length = float(s_new[-1] + np.linalg.norm(p_new[0] - p_new[-1]))
             else:
-                self.length = float(self.s[-1])
+                length = float(s_new[-1])
+            if length < max_shrink * length0:
+                break
+            self.p, self.s, self.length = p_new, s_new, length
             self._h = max(float(np.median(np.diff(self.s))), 1e-9)
         self.k = self._scaled_curvature()
 

@@ -125,3 +125,69 @@ def test_isosurface_stays_manifold_when_phi_nearly_touches_zero_at_grid_nodes():
     v, f = zero_level_surface(phi, vol)
     counts = _stl_edge_counts(v, f)
     assert np.all(counts == 2), np.unique(counts, return_counts=True)
+
+
+# ---------------------------------------------------------------- bend limit of the centerline
+# A branch of a reconstructed skeleton (aorta crop, intensities negated): 18 mm long, its ends
+# 1.3 mm apart, radius 1.4-2.5 mm (mm, relative to its first point)
+_NEAR_LOOP_POINTS = np.array([
+    (0, 0, 0), (0.33, -0.05, -0.27), (0.65, -0.11, -0.53), (0.97, -0.15, -0.8), (1.28, -0.19, -1.06),
+    (1.58, -0.22, -1.3), (1.88, -0.25, -1.51), (2.18, -0.27, -1.69), (2.47, -0.28, -1.8),
+    (2.76, -0.28, -1.86), (3.06, -0.29, -1.85), (3.36, -0.29, -1.78), (3.67, -0.28, -1.67),
+    (3.98, -0.27, -1.52), (4.29, -0.25, -1.36), (4.61, -0.23, -1.19), (4.92, -0.18, -1.01),
+    (5.21, -0.12, -0.83), (5.49, -0.03, -0.63), (5.73, 0.08, -0.41), (5.92, 0.21, -0.17),
+    (6.06, 0.36, 0.1), (6.14, 0.52, 0.38), (6.17, 0.7, 0.69), (6.14, 0.88, 1.01), (6.07, 1.08, 1.34),
+    (5.97, 1.27, 1.67), (5.86, 1.46, 2), (5.65, 1.78, 2.05), (5.44, 2.09, 2.11), (5.24, 2.39, 2.19),
+    (5.05, 2.67, 2.28), (4.85, 2.93, 2.41), (4.65, 3.16, 2.55), (4.44, 3.35, 2.7), (4.22, 3.5, 2.86),
+    (3.97, 3.59, 3.01), (3.71, 3.63, 3.14), (3.43, 3.6, 3.24), (3.15, 3.52, 3.31), (2.85, 3.39, 3.35),
+    (2.56, 3.22, 3.34), (2.28, 3.02, 3.3), (2.01, 2.8, 3.22), (1.75, 2.57, 3.1), (1.51, 2.34, 2.94),
+    (1.29, 2.1, 2.74), (1.09, 1.87, 2.5), (0.9, 1.64, 2.23), (0.74, 1.41, 1.94), (0.59, 1.18, 1.64),
+    (0.46, 0.95, 1.32), (0.33, 0.72, 0.99), (0.22, 0.48, 0.66), (0.11, 0.24, 0.33), (0, 0, 0),
+])
+_NEAR_LOOP_RADII = np.array([
+    1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43, 1.43,
+    1.48, 1.72, 2.28, 2.35, 2.3, 2.26, 2.36, 2.41, 2.41, 2.23, 2.11, 2.03, 1.82, 1.78, 1.72, 1.83,
+    1.92, 2.17, 2.31, 2.41, 2.45, 2.31, 2.29, 2.24, 2.12, 1.96, 1.88, 1.73, 1.73, 1.73, 1.73, 1.73,
+    1.73, 1.73, 1.73, 1.73, 1.73, 1.73, 1.73, 1.73,
+])
+
+
+def _near_loop(R=3.0, gap=1.3, n=56):
+    a = gap / (2 * R)
+    th = np.linspace(a, 2 * np.pi - a, n)
+    return np.stack([R * np.cos(th), R * np.sin(th), 0.3 * np.sin(3 * th)], 1)
+
+
+@pytest.mark.parametrize("which", ["reconstructed", "synthetic"])
+def test_bend_limit_of_a_branch_whose_ends_nearly_meet_does_not_run_away(which):
+    """A curve that bends tighter than 1.5 radii all along (ends nearly meeting) can never meet
+    the bend limit: each smoothing pass pulled it toward its chord, its samples bunched and the
+    kernel (radius / sample step) grew without bound: ZeroDivisionError (or a 14.6 PiB
+    allocation) on the reconstructed branch, a 17.9 mm curve collapsed to 1.35 mm on the
+    synthetic one. The limit now stops before the curve loses 15 % of its length."""
+    from recon.sections import Curve
+
+    if which == "reconstructed":
+        P, r = _NEAR_LOOP_POINTS, _NEAR_LOOP_RADII
+    else:
+        P = _near_loop()
+        r = np.interp(np.linspace(0, 1, len(P)), [0, 0.3, 0.5, 0.7, 1], [1.43, 2.3, 2.4, 1.8, 1.73])
+    smooth = Curve(P, r, smooth_sigma_radii=1.0)
+    c = Curve(P, r, smooth_sigma_radii=1.0, min_bend_radii=1.5)
+    assert np.all(np.isfinite(c.p)) and np.all(np.isfinite(c.k))
+    assert c.length >= 0.85 * smooth.length
+    np.testing.assert_allclose(c.p[[0, -1]], P[[0, -1]], atol=1e-9)  # ends kept
+
+
+def test_graph_with_a_near_loop_branch_meshes():
+    P = _NEAR_LOOP_POINTS
+    g = VascularGraph()
+    a, b = g.add_node(P[0]), g.add_node(P[-1])
+    g.add_branch(a, b, P, _NEAR_LOOP_RADII)
+    u = P[0] - P[len(P) // 2]
+    u /= np.linalg.norm(u)
+    a2, b2 = g.add_node(P[0] + 12 * u), g.add_node(P[-1] + 12 * u)
+    g.add_branch(a2, a, np.linspace(g.nodes[a2], P[0], 8), 1.43)
+    g.add_branch(b, b2, np.linspace(P[-1], g.nodes[b2], 8), 1.73)
+    s = mesh_graph(g.validate(), levels=1)
+    _assert_valid(s, s.graph)
