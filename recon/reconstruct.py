@@ -263,8 +263,22 @@ def _init_warp_quietly() -> None:
         get_warp()
 
 
-def _nothing_segmented(msg: str):
-    return VolumeError(f"nothing was segmented: {msg}")
+def _nothing_segmented(msg: str, params=None, spacing_zyx=None):
+    return VolumeError(f"nothing was segmented: {msg}{_scale_hint(params, spacing_zyx)}")
+
+
+def _scale_hint(params, spacing_zyx) -> str:
+    """A hint when the length parameters are far coarser than the voxel (the paper set them for
+    0.6 mm CTA: centerline.min_leaf_mm = 5 mm is about 8 voxels there, 125 at VascuSynth's 0.04)."""
+    if params is None or spacing_zyx is None:
+        return ""
+    vox = float(np.min(spacing_zyx))
+    ratio = params.centerline.min_leaf_mm / vox
+    if not ratio > 40.0:
+        return ""
+    return (f"; the voxel is {vox:g} mm, so centerline.min_leaf_mm={params.centerline.min_leaf_mm:g} mm is "
+            f"{ratio:.0f} voxels: for data finer than CTA, or not in millimetres, pass --length-scale voxel "
+            "(ReconstructParams.scaled_lengths)")
 
 
 # --------------------------------------------------------------------------- pipeline
@@ -330,7 +344,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
     counts["inside_voxels"] = n_inside
     if n_inside == 0:
         raise _nothing_segmented(f"the level set left no voxel inside (vessel intensity m={ls.vessel_mean:g}, "
-                                 f"sigma={ls.vessel_sd:g}, threshold={ls.init_threshold:g})")
+                                 f"sigma={ls.vessel_sd:g}, threshold={ls.init_threshold:g})", p, h)
     verts, faces = st.run("isosurface", zero_level_surface, ls.phi, volume)
     stage_info["isosurface"] = {"vertices": int(len(verts)), "triangles": int(len(faces))}
 
@@ -352,7 +366,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
             n_pruned += prune_leaves(g, min_leaf_mm=c.min_leaf_mm)
         if not g.branches:
             raise _nothing_segmented(f"no centerline is longer than centerline.min_leaf_mm={c.min_leaf_mm:g} mm "
-                                     f"({raw['branches']} skeleton branches, all pruned)")
+                                     f"({raw['branches']} skeleton branches, all pruned)", p, h)
         step = c.sample_mm if c.sample_mm is not None else 0.5 * float(h.min())
         n_ext = extend_open_ends(g, mask, volume, tangent_mm=c.tangent_mm, step_mm=step) if c.extend_ends else 0
         sd = c.smooth_sd_mm if c.smooth_sd_mm is not None else float(h.max())

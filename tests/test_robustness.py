@@ -191,3 +191,29 @@ def test_graph_with_a_near_loop_branch_meshes():
     g.add_branch(b, b2, np.linspace(P[-1], g.nodes[b2], 8), 1.73)
     s = mesh_graph(g.validate(), levels=1)
     _assert_valid(s, s.graph)
+
+
+# ---------------------------------------------------------------- reconstruction on another scale
+def test_nothing_segmented_on_a_fine_grid_says_to_scale_the_lengths():
+    """VascuSynth's 0.04-unit noise image without --length-scale: every centerline is shorter
+    than the paper's 5 mm pruning length and the run stopped with "nothing was segmented" and no
+    clue why; the error now names the voxel and --length-scale voxel, which then works."""
+    import sys
+    from pathlib import Path
+
+    from recon.errors import VolumeError
+    from recon.reconstruct import ReconstructParams, reconstruct
+    from recon.volume import Volume
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _vessel_volumes import render
+
+    h = 0.04
+    line = np.array([[-0.2, 0.5, 0.5], [2.6, 0.5, 0.5]])
+    vol = render((26, 26, 60), (h, h, h), [(line, 0.16)], noise_sd=0.0, seed=0)
+    assert isinstance(vol, Volume)
+    params = ReconstructParams(mesh_levels=None, device="cpu")
+    with pytest.raises(VolumeError, match=r"voxel is 0\.04 mm.*--length-scale voxel"):
+        reconstruct(vol, params)
+    res = reconstruct(vol, params.scaled_lengths(h / 0.6))
+    assert res.graph.total_length() > 0.8 * 2.4
