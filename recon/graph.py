@@ -266,6 +266,15 @@ class VascularGraph:
             if len(pts) < 2 or np.linalg.norm(pts[-1] - pts[0]) <= merge_tol_mm and len(pts) < 3:
                 raise GraphError(
                     f"branch {b.id}: fewer than 2 distinct points (source {b.source}, target {b.target})")
+            if b.source == b.target:
+                # a self-loop encloses nothing unless its points span a plane (one that runs
+                # out and back along a line has no direction to put its cross-sections in)
+                c = pts - pts.mean(axis=0)
+                sv = np.linalg.svd(c, compute_uv=False) if len(pts) >= 3 else np.zeros(2)
+                if not sv[1] > 1e-6 * max(float(sv[0]), merge_tol_mm):
+                    raise GraphError(
+                        f"branch {b.id}: a self-loop at node {b.source} whose points lie on one line "
+                        "(it must go around something)")
             b.points, b.radii = pts, rad
         used = {b.source for b in self.branches.values()} | {b.target for b in self.branches.values()}
         self.nodes = {n: p for n, p in self.nodes.items() if n in used}

@@ -116,6 +116,19 @@ def read_swc(path, *, units: str = "mm") -> VascularGraph:
             if r[6] not in ids:
                 raise GraphError(f"{path}: SWC sample {r[0]} has parent {r[6]}, which does not exist")
             children[r[6]].append(r[0])
+    # samples whose parent chain never reaches a root (parent links in a cycle) would be
+    # dropped without a word: refuse them
+    seen = set()
+    stack = [r[0] for r in rows if r[6] == -1]
+    while stack:
+        sid = stack.pop()
+        if sid not in seen:
+            seen.add(sid)
+            stack.extend(children[sid])
+    if len(seen) != len(rows):
+        cyc = sorted(sid for sid in ids if sid not in seen)
+        raise GraphError(f"{path}: {len(cyc)} SWC sample(s) have parent links in a cycle that never reaches a root "
+                         f"(parent -1), e.g. ids {cyc[:5]}")
     pos = {r[0]: np.array(r[2:5]) * scale for r in rows}
     rad = {r[0]: r[5] * scale for r in rows}
     typ = {r[0]: r[1] for r in rows}

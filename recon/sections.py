@@ -274,6 +274,9 @@ def broyden_solve(f, x0, *, jac0=None, max_iter=50, tol=1e-8):
     return best_x, best_n < tol, max_iter
 
 
+MAX_SECTIONS = 1_000_000  # cross-sections on one chain; far beyond any vessel at its own scale
+
+
 def distribute(curve: Curve, a: float, b: float, params: SectionParams) -> tuple[np.ndarray, dict]:
     """Arc lengths of cross-sections on ``[a, b]`` of ``curve`` by eq. (4).
 
@@ -296,6 +299,15 @@ def distribute(curve: Curve, a: float, b: float, params: SectionParams) -> tuple
     fine = np.linspace(a, b, max(int(span / max(curve._h, 1e-9)) + 2, 16))
     dens = 1.0 / np.maximum(2.0 * alpha * g(fine), params.min_spacing_mm)
     cum = np.concatenate([[0.0], np.cumsum(0.5 * (dens[1:] + dens[:-1]) * np.diff(fine))])
+    if not cum[-1] <= MAX_SECTIONS:
+        # e.g. positions in micrometres and radii in millimetres: eq. (4) would ask for
+        # millions of sections and the solve would exhaust memory
+        from .errors import MeshError
+
+        raise MeshError(
+            f"a centerline of {span:.6g} mm at radius {float(np.min(curve.r)):.3g}-{float(np.max(curve.r)):.3g} mm "
+            f"needs {float(cum[-1]):.3g} cross-sections (more than {MAX_SECTIONS}); are its points and radii "
+            "in the same unit?")
     n_seg = max(int(np.round(cum[-1])), 1)
     if n_seg == 1:
         return np.array([a, b]), {"converged": True, "iterations": 0,

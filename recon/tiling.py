@@ -396,6 +396,14 @@ def _solve_offsets(sides, chains, K, params: TilingParams, samples: int = 160):
     return d, ok
 
 
+def _distribute(ch: _Chain, a: float, b: float, sp: SectionParams):
+    """:func:`distribute` on a chain, its errors naming the chain's first branch."""
+    try:
+        return distribute(ch.curve, a, b, sp)
+    except MeshError as e:
+        raise MeshError(f"branch {ch.pieces[0].branch}: {e}") from None
+
+
 def _lies_inside(ch: _Chain, others: list) -> bool:
     """Whether the whole centerline of chain ``ch`` lies inside the tubes of ``others``
     (sampled at a quarter of the thinnest radius; a point is inside a tube when it is
@@ -851,7 +859,7 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
             continue
         L = ch.curve.length
         if ch.closed:
-            x, inf = distribute(ch.curve, 0.0, L, sp)
+            x, inf = _distribute(ch, 0.0, L, sp)
             x = x[:-1]  # periodic: last == first
         else:
             a, b = ch.d0, L - ch.d1
@@ -859,7 +867,7 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
                 raise MeshError(
                     f"branch {ch.pieces[0].branch}: too short ({L:.3g} mm) for the joints at its ends; "
                     "merge it into the joint or lengthen it")
-            x, inf = distribute(ch.curve, a, b, sp)
+            x, inf = _distribute(ch, a, b, sp)
         conv.append(inf["converged"])
         x = _drop_overlapping(ch.curve, x, K, closed=ch.closed)
         for n, g in win.items():

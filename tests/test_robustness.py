@@ -217,3 +217,46 @@ def test_nothing_segmented_on_a_fine_grid_says_to_scale_the_lengths():
         reconstruct(vol, params)
     res = reconstruct(vol, params.scaled_lengths(h / 0.6))
     assert res.graph.total_length() > 0.8 * 2.4
+
+
+# ---------------------------------------------------------------- malformed skeletons
+def test_points_and_radii_in_different_units_stop_with_a_clear_error_not_out_of_memory():
+    """A 1e9 mm branch of radius 1 mm (positions in a unit a million times the radii's) made
+    eq. (4) ask for 5e8 cross-sections and the mesher was killed for memory; now a MeshError
+    names the branch and the count."""
+    from recon.errors import MeshError
+
+    g = VascularGraph()
+    a, b = g.add_node([0, 0, 0]), g.add_node([1e9, 0, 0])
+    g.add_branch(a, b, np.linspace([0, 0, 0], [1e9, 0, 0], 4), 1.0)
+    with pytest.raises(MeshError, match=r"branch 0: .*5e\+08 cross-sections"):
+        mesh_graph(g.validate(), levels=0)
+
+
+def test_swc_parent_cycle_is_refused_not_dropped(tmp_path):
+    """Samples whose parent links form a cycle never reach a root; the reader dropped them (and
+    the vessel they trace) without a word."""
+    from recon.errors import GraphError
+    from recon.graph_io import read_swc
+
+    f = tmp_path / "cycle.swc"
+    f.write_text("1 1 0 0 0 1 -1\n2 3 5 0 0 1 1\n3 3 10 0 0 1 2\n"
+                 "10 3 0 5 0 1 12\n11 3 0 6 0 1 10\n12 3 0 7 0 1 11\n")
+    with pytest.raises(GraphError, match=r"cycle.*ids \[10, 11, 12\]"):
+        read_swc(f)
+
+
+def test_self_loop_along_a_line_is_refused():
+    """A self-loop out and back along a line (0 -> 1 -> 0 mm) passed validation and the mesher
+    divided by zero (NaN tangents), failing its own checks with warnings on stderr."""
+    from recon.errors import GraphError
+
+    g = VascularGraph()
+    a = g.add_node([0, 0, 0])
+    g.add_branch(a, a, [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 0, 0]], 1.0)
+    with pytest.raises(GraphError, match="self-loop at node 0 whose points lie on one line"):
+        g.validate()
+    h = VascularGraph()  # a small triangle loop still goes around something
+    a = h.add_node([0, 0, 0])
+    h.add_branch(a, a, [[0, 0, 0], [6, 0, 0], [0, 6, 0], [0, 0, 0]], 0.5)
+    h.validate()
