@@ -837,15 +837,31 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
     fallback = {cid for cid in bad if cid in current_clusters()}
     live = current_clusters()
     templ = {cid: tp for cid, tp in templ.items() if cid in live and tuple(live[cid]) == tp["sides"]}
-    for ci, ch in enumerate(chains):
-        if ci in contracted or ch.closed or (ch.start not in cparent and ch.end not in cparent):
-            continue
-        r = float(ch.curve.radius(0.5 * ch.curve.length))
-        room = ch.curve.length - 0.2 * r
-        if ch.d0 + ch.d1 > room:
-            f = max(room, 0.1 * ch.curve.length) / (ch.d0 + ch.d1)
-            ch.d0, ch.d1 = ch.d0 * f, ch.d1 * f
-            fallback |= {cfind(n) for n in (ch.start, ch.end) if n in cparent}
+
+    def clamp_offsets():
+        for ci, ch in enumerate(chains):
+            if ci in contracted or ch.closed or (ch.start not in cparent and ch.end not in cparent):
+                continue
+            r = float(ch.curve.radius(0.5 * ch.curve.length))
+            room = ch.curve.length - 0.2 * r
+            if ch.d0 + ch.d1 > room:
+                f = max(room, 0.1 * ch.curve.length) / (ch.d0 + ch.d1)
+                ch.d0, ch.d1 = ch.d0 * f, ch.d1 * f
+                fallback.update(cfind(n) for n in (ch.start, ch.end) if n in cparent)
+
+    clamp_offsets()
+    # a template joint pushed to the funnel by a clamped neighbour takes the hull's offsets:
+    # the template may put the trunk's square on the joint node itself (offset 0), where the
+    # funnel's sphere around the node has no room (zero-area joint faces)
+    while redo := [cid for cid in templ if cid in fallback]:
+        for cid in redo:
+            for (ci, side), di in zip(live[cid], solved[tuple(live[cid])][0]):
+                if side == 0:
+                    chains[ci].d0 = di
+                else:
+                    chains[ci].d1 = di
+            del templ[cid]
+        clamp_offsets()
     info["funnel_joints"] = len(fallback)
     info["swallowed_branches"] = sorted(int(p.branch) for ci in swallowed for p in chains[ci].pieces)
     for n, g in win.items():

@@ -260,3 +260,20 @@ def test_self_loop_along_a_line_is_refused():
     a = h.add_node([0, 0, 0])
     h.add_branch(a, a, [[0, 0, 0], [6, 0, 0], [0, 6, 0], [0, 0, 0]], 0.5)
     h.validate()
+
+
+def test_template_joint_that_falls_back_to_the_funnel_has_no_zero_area_faces():
+    """Random graph 559 (hypothesis found it): a three-branch joint took the bifurcation
+    template's offsets (trunk square on the node, offset 0); a clamped neighbour chain then sent
+    it to the funnel, whose sphere around the node had radius 0: 14 joint faces of 1e-9 mm^2."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _graphgen import random_graph
+
+    g = random_graph(559, loops=False, trees=2, short=False)
+    s = mesh_graph(g, levels=1)
+    _assert_valid(s, s.graph)
+    for m in s.levels:
+        assert check_mesh(m)["degenerate_faces"] == 0
