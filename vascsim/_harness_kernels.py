@@ -10,6 +10,7 @@ import warp as wp
 REGION_VESSEL = wp.constant(0)
 REGION_SHEATH = wp.constant(1)
 REGION_BEYOND_END = wp.constant(2)
+REGION_OUTSIDE = wp.constant(3)
 
 
 @wp.kernel
@@ -50,6 +51,7 @@ def classify_kernel(
     inlet_tangent: wp.vec3d,
     inlet_radius: wp.float64,
     inlet_offset: wp.float64,
+    inlet_back: wp.float64,                      # axial position of the sheath's back end (<= 0), mm
     # In: open vessel ends (plane point, outward unit normal, radius, plane offset)
     end_p: wp.array(dtype=wp.vec3d),
     end_t: wp.array(dtype=wp.vec3d),
@@ -99,10 +101,29 @@ def classify_kernel(
             radial = P - inlet_point - a * inlet_tangent
             rho = wp.length(radial)
             dc = rho - inlet_radius
+            # the wire between the driver and the sheath, outside the patient (no wall): this point
+            # and every point before it (toward the driver) behind the sheath's back end, and this
+            # one not inside the vessel (a vessel may run behind the inlet plane)
+            behind = a < inlet_back and not (d <= wp.float64(0.0))
+            j = int(0)
+            while behind and j < i:
+                if wp.dot(pos_mm[j], inlet_tangent) - inlet_offset >= inlet_back:
+                    behind = False
+                j += 1
+            if behind:
+                # reported as outside (no wall: no penetration, no escape); the query mode's response
+                # still guides it along the sheath's cylinder, as a sheath reaching to the driver
+                reg = 3
+                d = dc
+                nrm = radial / wp.max(rho, wp.float64(1e-12))
+                br = wp.int64(-1)
+                sg = wp.int64(-1)
+                al = wp.float64(wp.nan)
+                stt = -1
             # behind the inlet plane the lumen is the union of the sheath and the vessel: a point
             # still inside the vessel's own lumen there (where the vessel is wider than the sheath,
             # or leaves the inlet at an angle) is in the vessel, not outside the sheath
-            if not (d <= dc):
+            elif not (d <= dc):
                 reg = 1
                 d = dc
                 nrm = radial / wp.max(rho, wp.float64(1e-12))
@@ -122,7 +143,7 @@ def classify_kernel(
                     reg = 2
                     break
     cl = -d - radius
-    walled = reg != 2
+    walled = reg <= 1
     finite = wp.isfinite(d) and wp.isfinite(nrm[0]) and wp.isfinite(nrm[1]) and wp.isfinite(nrm[2])
     pe = wp.float64(0.0)
     if walled and finite:
@@ -144,7 +165,8 @@ def classify_kernel(
         f = f | 1
     if finite:
         f = f | 2
-    if walled and finite and (cl < near_mm + reach or active[i] != 0 or fast):
+    guided = walled or (reg == 3 and has_vel[0] != 0)      # has_vel: the query mode's response
+    if guided and finite and (cl < near_mm + reach or active[i] != 0 or fast):
         f = f | 4
     if walled and finite and d > radius:
         f = f | 8

@@ -33,8 +33,12 @@ Definitions (per wire point ``i``, axis point of the wire, wire radius ``r``; mm
 * the wire has *escaped* when a point is outside the wall by more than its radius
   (``distance > r``);
 * ``region``: :data:`REGION_VESSEL`, :data:`REGION_SHEATH` (behind the inlet plane and inside
-  the sheath rather than the vessel, i.e. not yet in the vessel) or :data:`REGION_BEYOND_END` (past an open vessel end: no wall there, no force,
-  no escape).
+  the sheath rather than the vessel, i.e. not yet in the vessel), :data:`REGION_BEYOND_END`
+  (past an open vessel end) or :data:`REGION_OUTSIDE` (behind the back end of the scene's
+  sheath: the wire between the driver and the sheath, outside the patient, where MuJoCo's finite
+  sheath leaves it free); no wall in the last two, so no penetration and no escape there (the
+  query mode's response still guides an outside point along the sheath's cylinder, a sheath
+  reaching to the driver).
 
 Timing: :meth:`CollisionMonitor.step` splits ``mj_step`` into ``mj_step1``/``mj_step2`` so the
 query sees the configuration MuJoCo is about to integrate and the penalty force acts in the same
@@ -96,10 +100,10 @@ import numpy as np
 from recon.errors import InputError
 
 __all__ = ["CollisionMonitor", "MonitorBatch", "WallContacts", "PenaltyParams", "WireChain", "ContactLog",
-           "MODES", "REGION_VESSEL", "REGION_SHEATH", "REGION_BEYOND_END", "RECORD_FIELDS"]
+           "MODES", "REGION_VESSEL", "REGION_SHEATH", "REGION_BEYOND_END", "REGION_OUTSIDE", "RECORD_FIELDS"]
 
 MODES = ("native", "query")
-REGION_VESSEL, REGION_SHEATH, REGION_BEYOND_END = 0, 1, 2
+REGION_VESSEL, REGION_SHEATH, REGION_BEYOND_END, REGION_OUTSIDE = 0, 1, 2, 3
 _KIND_WALL, _KIND_SHEATH = 1, 3  # scenes.mjcf geom user data [kind, branch, segment, ...]
 MM = 1e-3
 
@@ -328,7 +332,7 @@ class WallContacts:
     @property
     def walled(self) -> np.ndarray:
         """(p,) bool: points in the vessel or the sheath (where a wall is defined)."""
-        return self.region != REGION_BEYOND_END
+        return self.region <= REGION_SHEATH
 
     @property
     def touching(self) -> np.ndarray:
@@ -452,7 +456,18 @@ class CollisionMonitor:
                 raise InputError(f"inlet_site={inlet_site!r}: the site at {p.round(3).tolist()} mm is not inside the "
                                  f"vessel (signed distance {-r:.3g} mm)")
             t = t / np.linalg.norm(t)
-            self.inlet = dict(point=p, tangent=t, radius=r, offset=float(p @ t))
+            # the scene's sheath capsules end at ``back`` (mm along the tangent, <= 0): the wire behind
+            # them is outside the patient; a model without sheath geoms gets an endless sheath
+            back = -math.inf
+            sg = np.flatnonzero(sheath)
+            if len(sg):
+                c = data.geom_xpos[sg] / MM
+                ax = data.geom_xmat[sg].reshape(-1, 3, 3)[:, :, 2]
+                hl = model.geom_size[sg, 1] / MM
+                ends_mm = np.concatenate([c + hl[:, None] * ax, c - hl[:, None] * ax])
+                a_end = (ends_mm - p) @ t
+                back = float(min(0.0, a_end.min()))
+            self.inlet = dict(point=p, tangent=t, radius=r, offset=float(p @ t), back=back)
         sites = [s for s in range(model.nsite)
                  if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, s) or "").startswith(end_site_prefix)]
         ep, et = np.zeros((0, 3)), np.zeros((0, 3))
@@ -769,7 +784,10 @@ class CollisionMonitor:
             radial = Q - inl["point"] - a[:, None] * inl["tangent"]
             rho = np.linalg.norm(radial, axis=1)
             dc = rho - inl["radius"]
-            s = (a < 0.0) & ~(d <= dc)          # the union of the sheath and the vessel (as the kernel)
+            # the union of the sheath and the vessel within the sheath's capsules; behind its back end
+            # the cylinder guides the query mode's response all the way to the driver (as the kernel)
+            behind = (a < inl["back"]) & ~(d <= 0.0)
+            s = behind | ((a < 0.0) & ~(d <= dc))
             if s.any():
                 d[s] = dc[s]
                 n[s] = radial[s] / np.maximum(rho[s], 1e-12)[:, None]
@@ -1231,6 +1249,7 @@ class _MonitorKernels:
         it = np.zeros(3) if inl is None else np.asarray(inl["tangent"], float)
         ir = 0.0 if inl is None else float(inl["radius"])
         io = 0.0 if inl is None else float(inl["offset"])
+        ib = -1e300 if inl is None or not math.isfinite(inl["back"]) else float(inl["back"])
         ne = len(mon._end_r)
         m = max(ne, 1)
 
@@ -1269,7 +1288,7 @@ class _MonitorKernels:
         self.cmd_classify = _Replay(wp.launch(
             K.classify_kernel, dim=n, device=cpu, record_cmd=True,
             inputs=[self._pos, h["distance"], h["normal"], h["branch"], h["segment"], h["arclength"], h["status"],
-                    self.lo, has, wp.vec3d(*ip), wp.vec3d(*it), wp.float64(ir), wp.float64(io), *ends,
+                    self.lo, has, wp.vec3d(*ip), wp.vec3d(*it), wp.float64(ir), wp.float64(io), wp.float64(ib), *ends,
                     self._end_idx, self._n_on, wp.float64(r), cvel, com, pbody, proot, self._has_vel,
                     wp.float64(float(mon.penalty.reach_factor) * mon.h), wp.float64(mon.h),
                     wp.float64(float(mon.penalty.speculative_frac) * r), wp.float64(near), self._active],
@@ -1374,7 +1393,7 @@ class ContactLog:
         self._n = 0
 
     def add(self, wc: WallContacts) -> None:
-        walled = wc.region != REGION_BEYOND_END
+        walled = wc.region <= REGION_SHEATH
         sel = np.flatnonzero(walled & ((wc.clearance_mm < wc.margin_mm) | (wc.native_count > 0)))   # wc.touching
         k = len(sel)
         s = self._series
