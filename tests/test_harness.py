@@ -366,6 +366,38 @@ def test_tip_swinging_back_behind_the_inlet_stays_in_the_vessel(aorta_sideways_g
                    f"aorta end 3 {mode}, gravity +y")
 
 
+def test_wire_behind_the_sheath_is_outside_the_patient(tube):
+    """MuJoCo's sheath is finite: behind its back end the wire (toward the driver) touches nothing
+    and may bow freely; the monitor reports it outside (no penetration, no escape) instead of
+    measuring it against an endless sheath cylinder (the BraVa bench's native run was stopped as
+    'escaped' there). The same bow inside the sheath's length is an escape."""
+    from vascsim.harness import REGION_OUTSIDE
+
+    for where, expect_escape in (("behind", False), ("inside", True)):
+        model, data, mon = _monitor(tube, mode="native")
+        back = mon.inlet["back"]
+        assert -200.0 < back < 0.0
+        # a smooth 3 mm bow of the wire (sheath radius 2 mm) over 40 mm behind the sheath, or within it
+        a0, a1 = (back - 50.0, back - 10.0) if where == "behind" else (back + 1.0, -1.0)
+        x = np.concatenate([np.linspace(a0 - 60.0, a0, 61)[:-1], np.linspace(a0, a1, 161), np.linspace(a1, 30.0, 200)[1:]])
+        bump = np.where((x > a0) & (x < a1), np.sin(np.pi * (x - a0) / (a1 - a0)) ** 2, 0.0)
+        poly = np.stack([x, 3.0 * bump, 0.0 * x], axis=1)
+        pose_wire_along(model, data, mon.chain, poly)
+        wc = mon.update()
+        a = (wc.position_mm - mon.inlet["point"]) @ mon.inlet["tangent"]
+        rho = np.linalg.norm(wc.position_mm[:, 1:], axis=1)
+        bowed = (rho > 2.0 + 2 * wc.radius_mm) & (a < 0)
+        assert bowed.any()
+        assert wc.escaped == expect_escape, where
+        if where == "behind":
+            assert np.all(wc.region[bowed] == REGION_OUTSIDE)
+            assert np.all(a[wc.region == REGION_OUTSIDE] < back)
+            assert not wc.walled[bowed].any() and wc.max_penetration_mm < 1e-9
+        else:
+            assert np.all(wc.region[bowed] == REGION_SHEATH)
+        mon.detach()
+
+
 def test_deterministic_for_a_seed(yscene):
     a = run_scenario(yscene, target=2, mode="query", steps=700, seed=7, drive=FAST)
     b = run_scenario(yscene, target=2, mode="query", steps=700, seed=7, drive=FAST)
