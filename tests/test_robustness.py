@@ -277,3 +277,33 @@ def test_template_joint_that_falls_back_to_the_funnel_has_no_zero_area_faces():
     _assert_valid(s, s.graph)
     for m in s.levels:
         assert check_mesh(m)["degenerate_faces"] == 0
+
+
+# ---------------------------------------------------------------- known limits (strict xfail)
+@pytest.mark.xfail(strict=True, reason="a joint corner of >120 degrees between two branches is cut by the "
+                   "hull of their end squares: node 4.2 mm (4 r) outside the surface")
+def test_sharp_two_branch_corner_keeps_its_node_inside():
+    g = VascularGraph()
+    r0, a, b = g.add_node([-10, 0, 0]), g.add_node([0, 0, 0]), g.add_node([10, 0, 0])
+    g.add_branch(r0, a, np.linspace([-10, 0, 0], [0, 0, 0], 6), 1.0)
+    g.add_branch(a, b, np.linspace([0, 0, 0], [10, 0, 0], 6), 1.0)
+    g.add_branch(a, b, [[0, 0, 0], [5, 4, 0], [10, 0, 0]], 1.0)
+    s = mesh_graph(g.validate(), levels=2)
+    _assert_valid(s, s.graph)
+    assert _centerline_outside(s, s.graph) == []
+
+
+@pytest.mark.xfail(strict=True, reason="funnel joints (branch ends that never separate) keep the separation "
+                   "solve's long offsets and pinch to a point at the joint: centerlines up to 1.9 mm outside")
+def test_funnel_joints_keep_the_centerlines_inside():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _graphgen import random_graph
+
+    g = random_graph(100, trees=2)
+    s = mesh_graph(g, levels=2)
+    _assert_valid(s, s.graph)
+    assert s.report["tiling"]["funnel_joints"] > 0
+    assert _centerline_outside(s, s.graph) == []
