@@ -307,3 +307,46 @@ def test_funnel_joints_keep_the_centerlines_inside():
     _assert_valid(s, s.graph)
     assert s.report["tiling"]["funnel_joints"] > 0
     assert _centerline_outside(s, s.graph) == []
+
+
+# ----------------------------------------------------------------------------- CLI error lines
+def test_an_internal_error_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    """A bug of ours (any exception that is not the user's) prints one line, exit code 1; the
+    traceback comes with VASCSIM_DEBUG=1. A file-system error is the user's: exit code 2."""
+    from vascsim.cli import main
+    from vascsim.commands import phantom
+
+    def boom(args):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(phantom, "run", boom)
+    monkeypatch.delenv("VASCSIM_DEBUG", raising=False)
+    assert main(["phantom", "--out", str(tmp_path / "p")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "internal error: ZeroDivisionError" in err[0] and "VASCSIM_DEBUG" in err[0]
+    monkeypatch.setenv("VASCSIM_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        main(["phantom", "--out", str(tmp_path / "p")])
+    monkeypatch.delenv("VASCSIM_DEBUG")
+
+    def denied(args):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "p"))
+
+    monkeypatch.setattr(phantom, "run", denied)
+    assert main(["phantom", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Permission denied" in err[0]
+
+
+def test_a_point_target_far_from_every_vessel_is_refused():
+    from recon.errors import InputError
+    from recon.examples import y_junction
+    from vascsim.navigation import resolve_target
+
+    g = y_junction()
+    inlet = next(iter(g.ends()))
+    with pytest.raises(InputError, match="nearest vessel centerline"):
+        resolve_target(g, "1e9,0,0", inlet_node=inlet)
+    p = g.branches[next(iter(g.branches))].points[-1]
+    kind, q, _ = resolve_target(g, ",".join(f"{x:.6f}" for x in p + 1.0), inlet_node=inlet)
+    assert kind == "point" and np.allclose(q, p + 1.0, atol=1e-5)

@@ -2,8 +2,9 @@
 
 Each subcommand lives in its own module under :mod:`vascsim.commands` and
 exposes ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
-Errors that users cause (:class:`recon.errors.VascsimError`) become one line on
-stderr and exit code 2; no traceback.
+Errors that users cause (:class:`recon.errors.VascsimError`, and the file system's
+``OSError``) become one line on stderr and exit code 2; anything else is a bug of ours and is
+one line too (``internal error``, exit code 1), with the traceback when ``VASCSIM_DEBUG`` is set.
 """
 
 from __future__ import annotations
@@ -66,6 +67,17 @@ def main(argv=None) -> int:
     except MemoryError:
         print(f"vascsim {args.command}: error: out of memory", file=sys.stderr)
         return 3
+    except OSError as e:        # the file system's word (permission, disk full, ...): the user's to fix
+        if os.environ.get("VASCSIM_DEBUG"):
+            raise
+        print(f"vascsim {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:      # a bug of ours: still one line, the traceback on request
+        if os.environ.get("VASCSIM_DEBUG"):
+            raise
+        print(f"vascsim {args.command}: internal error: {type(e).__name__}: {e} "
+              f"(set VASCSIM_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -166,6 +166,14 @@ def resolve_target(graph, target, *, inlet_node: int):
         p = np.asarray(target, float).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise InputError(f"target={target!r}: a point target needs 3 finite coordinates in mm")
+        # a point target lies in or near the vessels (the route ends where it comes closest to it)
+        pts = np.concatenate([b.points for b in graph.branches.values()])
+        rmax = float(max(b.radii.max() for b in graph.branches.values()))
+        gap = float(np.sqrt(((pts - p) ** 2).sum(axis=1).min()))
+        reach = max(20.0, 5.0 * rmax)
+        if gap > reach:
+            raise InputError(f"target={target!r}: the point is {gap:.4g} mm from the nearest vessel centerline "
+                             f"(at most {reach:g} mm expected; coordinates are the graph's, in mm)")
         return ("point", p, "point " + ",".join(f"{x:g}" for x in p))
     if isinstance(target, (int, np.integer)):
         key = int(target)
