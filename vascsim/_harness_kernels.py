@@ -110,21 +110,16 @@ def classify_kernel(
                 if wp.dot(pos_mm[j], inlet_tangent) - inlet_offset >= inlet_back:
                     behind = False
                 j += 1
+            # outside: reported without a wall (no penetration, no escape), but the query mode's
+            # response still guides it along the sheath's cylinder, as a sheath reaching to the
+            # driver. Else, behind the inlet plane the lumen is the union of the sheath and the
+            # vessel: a point still inside the vessel's own lumen there (where the vessel is wider
+            # than the sheath, or leaves the inlet at an angle) is in the vessel, not the sheath
             if behind:
-                # reported as outside (no wall: no penetration, no escape); the query mode's response
-                # still guides it along the sheath's cylinder, as a sheath reaching to the driver
                 reg = 3
-                d = dc
-                nrm = radial / wp.max(rho, wp.float64(1e-12))
-                br = wp.int64(-1)
-                sg = wp.int64(-1)
-                al = wp.float64(wp.nan)
-                stt = -1
-            # behind the inlet plane the lumen is the union of the sheath and the vessel: a point
-            # still inside the vessel's own lumen there (where the vessel is wider than the sheath,
-            # or leaves the inlet at an angle) is in the vessel, not outside the sheath
             elif not (d <= dc):
                 reg = 1
+            if reg != 0:
                 d = dc
                 nrm = radial / wp.max(rho, wp.float64(1e-12))
                 br = wp.int64(-1)
