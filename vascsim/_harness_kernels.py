@@ -94,7 +94,7 @@ def classify_kernel(
     sg = wp.int64(q_segment[lo + i])
     al = wp.float64(q_arclength[lo + i])
     stt = q_status[lo + i]
-    reg = int(0)
+    reg = int(REGION_VESSEL)
     if has_inlet != 0:
         a = wp.dot(P, inlet_tangent) - inlet_offset
         if a < wp.float64(0.0):
@@ -116,17 +116,17 @@ def classify_kernel(
             # vessel: a point still inside the vessel's own lumen there (where the vessel is wider
             # than the sheath, or leaves the inlet at an angle) is in the vessel, not the sheath
             if behind:
-                reg = 3
+                reg = REGION_OUTSIDE
             elif not (d <= dc):
-                reg = 1
-            if reg != 0:
+                reg = REGION_SHEATH
+            if reg != REGION_VESSEL:
                 d = dc
                 nrm = radial / wp.max(rho, wp.float64(1e-12))
                 br = wp.int64(-1)
                 sg = wp.int64(-1)
                 al = wp.float64(wp.nan)
                 stt = -1
-    if reg == 0:
+    if reg == REGION_VESSEL:
         for k in range(n_on[0]):
             e = end_idx[k]
             t = end_t[e]
@@ -135,10 +135,10 @@ def classify_kernel(
                 rr = P - end_p[e] - ax * t
                 lim = end_r[e] + radius
                 if wp.dot(rr, rr) <= lim * lim:
-                    reg = 2
+                    reg = REGION_BEYOND_END
                     break
     cl = -d - radius
-    walled = reg <= 1
+    walled = reg == REGION_VESSEL or reg == REGION_SHEATH
     finite = wp.isfinite(d) and wp.isfinite(nrm[0]) and wp.isfinite(nrm[1]) and wp.isfinite(nrm[2])
     pe = wp.float64(0.0)
     if walled and finite:
@@ -160,7 +160,7 @@ def classify_kernel(
         f = f | 1
     if finite:
         f = f | 2
-    guided = walled or (reg == 3 and has_vel[0] != 0)      # has_vel: the query mode's response
+    guided = walled or (reg == REGION_OUTSIDE and has_vel[0] != 0)      # has_vel: the query mode's response
     if guided and finite and (cl < near_mm + reach or active[i] != 0 or fast):
         f = f | 4
     if walled and finite and d > radius:

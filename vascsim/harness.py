@@ -784,8 +784,9 @@ class CollisionMonitor:
             radial = Q - inl["point"] - a[:, None] * inl["tangent"]
             rho = np.linalg.norm(radial, axis=1)
             dc = rho - inl["radius"]
-            # the union of the sheath and the vessel within the sheath's capsules; behind its back end
-            # the cylinder guides the query mode's response all the way to the driver (as the kernel)
+            # behind the inlet plane the union of the sheath and the vessel; behind the sheath's back
+            # end the cylinder guides the response all the way to the driver (the kernel's rule,
+            # without its check of the points toward the driver: these are candidates already)
             behind = (a < inl["back"]) & ~(d <= 0.0)
             s = behind | ((a < 0.0) & ~(d <= dc))
             if s.any():
@@ -1249,7 +1250,7 @@ class _MonitorKernels:
         it = np.zeros(3) if inl is None else np.asarray(inl["tangent"], float)
         ir = 0.0 if inl is None else float(inl["radius"])
         io = 0.0 if inl is None else float(inl["offset"])
-        ib = -1e300 if inl is None or not math.isfinite(inl["back"]) else float(inl["back"])
+        ib = -math.inf if inl is None else float(inl["back"])
         ne = len(mon._end_r)
         m = max(ne, 1)
 
