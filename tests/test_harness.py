@@ -244,15 +244,15 @@ def test_mode_switch_and_detach_restore_the_model(yscene):
     assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
     data.ctrl[mon.chain.push_actuator] = 0.02
     mon.step(300)
-    assert np.any(data.xfrc_applied != 0)   # the wire rests on the sheath: the monitor holds it
+    assert np.any(data.qfrc_applied != 0)   # the wire rests on the sheath: the monitor holds it
     mon.set_mode("native")
     assert np.array_equal(model.geom_contype, ct0) and int(model.opt.disableflags) == fl0
-    assert not np.any(data.xfrc_applied)
+    assert not np.any(data.qfrc_applied)
     mon.set_mode("query")
     mon.step(20)
     mon.detach()
     assert np.array_equal(model.geom_contype, ct0) and np.array_equal(model.geom_conaffinity, ca0)
-    assert int(model.opt.disableflags) == fl0 and not np.any(data.xfrc_applied)
+    assert int(model.opt.disableflags) == fl0 and not np.any(data.qfrc_applied)
     with pytest.raises(InputError, match="mode"):
         mon.set_mode("magic")
 

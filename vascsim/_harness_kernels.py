@@ -177,3 +177,298 @@ def classify_kernel(
     clearance[i] = cl
     pen[i] = pe
     flags[i] = f
+
+
+# ----------------------------------------------------------------------------- query-mode response
+# One thread does the whole implicit penalty solve of a step (CollisionMonitor._penalty, whose
+# docstring has the equations): a few candidates, a few hundred dofs, so the work is a handful of
+# small dense solves and what the single kernel saves is the Python around them. M_hat = U U^T,
+# U upper triangular in MuJoCo's dof order (parents first): a point's Jacobian row is zero past the
+# last dof that moves it (``top``), and so is its solve with U.
+
+
+@wp.func
+def _dot_rr(A: wp.array2d(dtype=wp.float64), ra: int, B: wp.array2d(dtype=wp.float64), rb: int, j0: int,
+            j1: int) -> wp.float64:
+    # sum_j A[ra, j] B[rb, j] over j0 <= j < j1, four partial sums (the loop-carried dependency of one
+    # sum held these solves to a third of the core's rate)
+    s0 = wp.float64(0.0)
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
+    s3 = wp.float64(0.0)
+    j = j0
+    while j + 4 <= j1:
+        s0 += A[ra, j] * B[rb, j]
+        s1 += A[ra, j + 1] * B[rb, j + 1]
+        s2 += A[ra, j + 2] * B[rb, j + 2]
+        s3 += A[ra, j + 3] * B[rb, j + 3]
+        j += 4
+    while j < j1:
+        s0 += A[ra, j] * B[rb, j]
+        j += 1
+    return (s0 + s1) + (s2 + s3)
+
+
+@wp.func
+def _dot_rv(A: wp.array2d(dtype=wp.float64), ra: int, x: wp.array(dtype=wp.float64), j0: int,
+            j1: int) -> wp.float64:
+    # sum_j A[ra, j] x[j] over j0 <= j < j1 (as _dot_rr)
+    s0 = wp.float64(0.0)
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
+    s3 = wp.float64(0.0)
+    j = j0
+    while j + 4 <= j1:
+        s0 += A[ra, j] * x[j]
+        s1 += A[ra, j + 1] * x[j + 1]
+        s2 += A[ra, j + 2] * x[j + 2]
+        s3 += A[ra, j + 3] * x[j + 3]
+        j += 4
+    while j < j1:
+        s0 += A[ra, j] * x[j]
+        j += 1
+    return (s0 + s1) + (s2 + s3)
+
+
+@wp.func
+def _solve_u(U: wp.array2d(dtype=wp.float64), y: wp.array2d(dtype=wp.float64), row: int, top: int,
+             x: wp.array2d(dtype=wp.float64)):
+    # x[row, :top+1] = U^-1 y[row, :top+1] (back substitution; the entries past top are zero)
+    for ii in range(top + 1):
+        i = top - ii
+        x[row, i] = (y[row, i] - _dot_rr(U, i, x, row, i + 1, top + 1)) / U[i, i]
+
+
+@wp.func
+def _solve_m(U: wp.array2d(dtype=wp.float64), Ut: wp.array2d(dtype=wp.float64), y: wp.array(dtype=wp.float64),
+             nv: int, z: wp.array(dtype=wp.float64), x: wp.array(dtype=wp.float64)):
+    # x = M_hat^-1 y = U^-T U^-1 y (z: scratch; Ut = U^T, so both passes read rows)
+    for ii in range(nv):
+        i = nv - 1 - ii
+        z[i] = (y[i] - _dot_rv(U, i, z, i + 1, nv)) / U[i, i]
+    for i in range(nv):
+        x[i] = (z[i] - _dot_rv(Ut, i, x, 0, i)) / U[i, i]
+
+
+@wp.func
+def _nnls(S: wp.array2d(dtype=wp.float64), b: wp.array(dtype=wp.float64), na: int, scale: wp.float64,
+          act: wp.array(dtype=wp.int32), sel: wp.array(dtype=wp.int32), C: wp.array2d(dtype=wp.float64),
+          xs: wp.array(dtype=wp.float64), x: wp.array(dtype=wp.float64)) -> int:
+    # x >= 0 with S x = b where x > 0 and S x >= b where x = 0: the active set of
+    # harness._nonneg_cholsolve (started from act); 0 when settled, 1 when not after 2 na + 4 solves
+    for it in range(2 * na + 4):
+        ns = int(0)
+        for i in range(na):
+            x[i] = wp.float64(0.0)
+            if act[i] != 0:
+                sel[ns] = i
+                ns += 1
+        if ns > 0:
+            for p in range(ns):                      # Cholesky of S[sel, sel] (lower, in C)
+                for q in range(p + 1):
+                    s = S[sel[p], sel[q]]
+                    for t in range(q):
+                        s -= C[p, t] * C[q, t]
+                    if p == q:
+                        C[p, p] = wp.sqrt(wp.max(s, wp.float64(1e-300)))
+                    else:
+                        C[p, q] = s / C[q, q]
+            for p in range(ns):
+                s = b[sel[p]]
+                for t in range(p):
+                    s -= C[p, t] * xs[t]
+                xs[p] = s / C[p, p]
+            for pp in range(ns):
+                p = ns - 1 - pp
+                s = xs[p]
+                for t in range(p + 1, ns):
+                    s -= C[t, p] * xs[t]
+                xs[p] = s / C[p, p]
+            nbad = int(0)
+            for p in range(ns):
+                if xs[p] < -scale:
+                    act[sel[p]] = 0
+                    nbad += 1
+            if nbad > 0:
+                continue
+            for p in range(ns):
+                x[sel[p]] = wp.max(xs[p], wp.float64(0.0))
+            if ns == na:
+                return 0
+        kbest = int(-1)
+        rbest = wp.float64(0.0)
+        for i in range(na):
+            if act[i] == 0:
+                r = -b[i]
+                for j in range(na):
+                    r += S[i, j] * x[j]
+                if kbest < 0 or r < rbest:
+                    kbest = i
+                    rbest = r
+        if kbest < 0 or rbest >= -scale:
+            return 0
+        act[kbest] = 1
+    return 1
+
+
+@wp.func
+def _point_vel(cdof: wp.array2d(dtype=wp.float64), mask: wp.array2d(dtype=wp.float64), pidx: int, top: int,
+               q: wp.array(dtype=wp.float64), r: wp.vec3d) -> wp.vec3d:
+    # J q for the point pidx at offset r from its tree's com
+    w = wp.vec3d()
+    l = wp.vec3d()
+    for v in range(top + 1):
+        c = mask[pidx, v] * q[v]
+        w += c * wp.vec3d(cdof[v, 0], cdof[v, 1], cdof[v, 2])
+        l += c * wp.vec3d(cdof[v, 3], cdof[v, 4], cdof[v, 5])
+    return l + wp.cross(w, r)
+
+
+@wp.func
+def _jt(cdof: wp.array2d(dtype=wp.float64), mask: wp.array2d(dtype=wp.float64), cand: wp.array(dtype=wp.int32),
+        top: wp.array(dtype=wp.int32), R: wp.array(dtype=wp.vec3d), Fv: wp.array(dtype=wp.vec3d), na: int, nv: int,
+        out: wp.array(dtype=wp.float64)):
+    # out = J^T F over the candidates (generalised force of the point forces)
+    for v in range(nv):
+        out[v] = wp.float64(0.0)
+    for i in range(na):
+        Fi = Fv[i]
+        tq = wp.cross(R[i], Fi)
+        p = cand[i]
+        for v in range(top[i] + 1):
+            out[v] += mask[p, v] * (Fi[0] * cdof[v, 3] + Fi[1] * cdof[v, 4] + Fi[2] * cdof[v, 5]
+                                    + tq[0] * cdof[v, 0] + tq[1] * cdof[v, 1] + tq[2] * cdof[v, 2])
+
+
+@wp.kernel
+def penalty_kernel(
+    # In: this solve's candidates (first n_cand[0] slots): point ids, outward normals, penetration (m),
+    # pushed in the last step or inside the wall now (the active set's start)
+    n_cand: wp.array(dtype=wp.int32),
+    cand: wp.array(dtype=wp.int32),
+    cn: wp.array(dtype=wp.vec3d),
+    cp: wp.array(dtype=wp.float64),
+    cstart: wp.array(dtype=wp.int32),
+    # In: the points (mm), their trees' com (zero-copy data.subtree_com), MuJoCo's motion axes
+    # (zero-copy data.cdof), the dofs that move each point, the last of them
+    pos_mm: wp.array(dtype=wp.vec3d),
+    subtree_com: wp.array(dtype=wp.vec3d),
+    point_root: wp.array(dtype=wp.int32),
+    cdof: wp.array2d(dtype=wp.float64),
+    mask: wp.array2d(dtype=wp.float64),
+    point_top: wp.array(dtype=wp.int32),
+    # In: M_hat = U U^T (refreshed at each calibration), this step's free joint velocities
+    U: wp.array2d(dtype=wp.float64),
+    Ut: wp.array2d(dtype=wp.float64),
+    vfree: wp.array(dtype=wp.float64),
+    nv: int,
+    h: wp.float64,
+    k: wp.float64,
+    zeta: wp.float64,
+    mu: wp.float64,
+    normal_pass: int,
+    tol: wp.float64,
+    # scratch
+    JN: wp.array2d(dtype=wp.float64),
+    Y: wp.array2d(dtype=wp.float64),
+    S: wp.array2d(dtype=wp.float64),
+    C: wp.array2d(dtype=wp.float64),
+    R: wp.array(dtype=wp.vec3d),
+    V: wp.array(dtype=wp.vec3d),
+    top: wp.array(dtype=wp.int32),
+    g: wp.array(dtype=wp.float64),
+    rhs0: wp.array(dtype=wp.float64),
+    rhs: wp.array(dtype=wp.float64),
+    f: wp.array(dtype=wp.float64),
+    xs: wp.array(dtype=wp.float64),
+    act: wp.array(dtype=wp.int32),
+    sel: wp.array(dtype=wp.int32),
+    tv: wp.array(dtype=wp.float64),
+    tz: wp.array(dtype=wp.float64),
+    dv: wp.array(dtype=wp.float64),
+    # Out: point forces (N) of the candidates, their generalised force J^T F, status (0 solved,
+    # 1 / 2 the first / second active-set solve did not settle: the caller falls back)
+    F: wp.array(dtype=wp.vec3d),
+    qmine: wp.array(dtype=wp.float64),
+    status: wp.array(dtype=wp.int32),
+):
+    na = n_cand[0]
+    status[0] = 0
+    zero = wp.float64(0.0)
+    # normal rows of the Jacobians and the points' free velocities
+    for i in range(na):
+        p = cand[i]
+        r = pos_mm[p] * wp.float64(0.001) - subtree_com[point_root[p]]
+        R[i] = r
+        n = cn[i]
+        rn = wp.cross(r, n)
+        tp = point_top[p]
+        top[i] = tp
+        for v in range(nv):
+            JN[i, v] = zero
+        for v in range(tp + 1):
+            JN[i, v] = mask[p, v] * (n[0] * cdof[v, 3] + n[1] * cdof[v, 4] + n[2] * cdof[v, 5]
+                                     + rn[0] * cdof[v, 0] + rn[1] * cdof[v, 1] + rn[2] * cdof[v, 2])
+        V[i] = _point_vel(cdof, mask, p, tp, vfree, r)
+        _solve_u(U, JN, i, tp, Y)
+    # G = Y Y^T (rows of Y past top are zero); S = h G + diag(1 / w)
+    bmax = wp.float64(1.0)
+    for i in range(na):
+        for j in range(i + 1):
+            s = _dot_rr(Y, i, Y, j, 0, wp.min(top[i], top[j]) + 1)
+            S[i, j] = h * s
+            S[j, i] = h * s
+        gi = wp.max(S[i, i] / h, wp.float64(1e-300))
+        g[i] = gi
+        w = wp.float64(2.0) * zeta * wp.sqrt(k / gi) + h * k
+        S[i, i] += wp.float64(1.0) / w
+        rhs0[i] = k * cp[i] / w + wp.dot(V[i], cn[i])
+        bmax = wp.max(bmax, wp.abs(rhs0[i]))
+        act[i] = 0
+        if cstart[i] != 0 or cp[i] > zero:
+            act[i] = 1
+    scale = tol * bmax
+    if _nnls(S, rhs0, na, scale, act, sel, C, xs, f) != 0:
+        status[0] = 1
+        return
+    anyf = int(0)
+    for i in range(na):
+        F[i] = wp.vec3d()
+        if f[i] > zero:
+            anyf = 1
+    if mu > zero and anyf != 0:
+        # velocity change of the normal response: h M_hat^-1 jn^T (-f)
+        for v in range(nv):
+            tv[v] = zero
+        for i in range(na):
+            for v in range(top[i] + 1):
+                tv[v] -= h * f[i] * JN[i, v]
+        _solve_m(U, Ut, tv, nv, tz, dv)
+        for i in range(na):
+            n = cn[i]
+            vn = V[i] + _point_vel(cdof, mask, cand[i], top[i], dv, R[i])
+            vt = vn - wp.dot(vn, n) * n
+            sl = wp.length(vt)
+            t = vt / wp.max(sl, wp.float64(1e-300))
+            ft = wp.min(mu * f[i], sl / (h * g[i]))
+            F[i] = -ft * t
+        if normal_pass != 0:
+            # the normal forces again, with the friction's effect on the normal speeds
+            _jt(cdof, mask, cand, top, R, F, na, nv, tv)
+            _solve_m(U, Ut, tv, nv, tz, dv)
+            bmax2 = wp.float64(1.0)
+            for i in range(na):
+                s = rhs0[i]
+                for v in range(top[i] + 1):
+                    s += h * JN[i, v] * dv[v]
+                rhs[i] = s
+                bmax2 = wp.max(bmax2, wp.abs(s))
+            if _nnls(S, rhs, na, tol * bmax2, act, sel, C, xs, f) != 0:
+                status[0] = 2
+                return
+            for i in range(na):
+                fl = wp.length(F[i])
+                F[i] = F[i] * wp.min(wp.float64(1.0), mu * f[i] / wp.max(fl, wp.float64(1e-300)))
+    for i in range(na):
+        F[i] = F[i] - f[i] * cn[i]
+    _jt(cdof, mask, cand, top, R, F, na, nv, qmine)

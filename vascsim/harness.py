@@ -16,7 +16,8 @@ Two collision modes (:attr:`CollisionMonitor.mode`, switchable at any time):
 ``query``
     MuJoCo's wall contacts are switched off (``contype``/``conaffinity`` of the wall and sheath
     geoms set to 0, and the contact stage disabled when nothing else can collide) and the monitor
-    applies the wall response itself through ``data.xfrc_applied``: a penalty spring plus damping
+    applies the wall response itself through ``data.qfrc_applied`` (the generalised force
+    ``J^T F`` of the point forces ``F``; the user's own share of it is kept): a penalty spring plus damping
     along the wall normal wherever a wire point's axis is closer to the wall than the wire radius
     (clearance below 0), and Coulomb friction against the sliding direction. All wall contacts
     (vessel and sheath) go through one solve, so none lags behind another.
@@ -413,10 +414,12 @@ class CollisionMonitor:
             raise InputError(f"prefix={prefix!r}: the wire's bodies are not ordered base to tip")
         self._slot_starts = np.concatenate([[0], np.nonzero(np.diff(self._point_slot))[0] + 1])
         self._slot_ids = self._point_slot[self._slot_starts]
-        self._mine = np.zeros((len(self._wire_bodies), 6))
+        self._mine = np.zeros(model.nv)            # this monitor's share of data.qfrc_applied
         self._calibrated = False
         self._scratch = mujoco.MjData(model)
         self._servos = _velocity_servos(model)
+        self._servo_lin = None
+        self._point_ids = np.arange(self.n_points)
         self._sat_cal = ()
         self._bend_qadr = np.array([model.jnt_qposadr[j] for j in range(model.njnt)
                                     if model.jnt_bodyid[j] in set(self.chain.bodies.tolist())
@@ -429,6 +432,15 @@ class CollisionMonitor:
         self._active = np.zeros(self.chain.n_points, np.int32)   # pushed last step (stays a candidate)
         self._was_active = np.zeros(self.chain.n_points, np.int32)
         self._point_root = model.body_rootid[self.chain.point_body]
+        # the dofs that move each wire point (those of its body and the body's ancestors): with
+        # MuJoCo's com-based motion axes ``cdof`` the point Jacobian is
+        # ``J[:, v] = mask[v] (cdof_lin[v] + cdof_ang[v] x (p - subtree_com[root]))`` (what ``mj_jac`` computes)
+        self._dof_mask = _dof_masks(model, self.chain.point_body)
+        nz = self._dof_mask != 0
+        self._point_top = np.where(nz.any(axis=1), model.nv - 1 - np.argmax(nz[:, ::-1], axis=1), -1).astype(np.int32)
+        self._U = np.zeros((model.nv, model.nv))    # M_hat = U U^T, U upper (dense; calibrate)
+        self._Ut = np.zeros((model.nv, model.nv))   # U^T (rows of it are U's columns)
+        self._ld_index, self._ld_ok = None, None
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
         self._since_cal = 0
 
@@ -530,7 +542,7 @@ class CollisionMonitor:
 
     def _clear_forces(self):
         if self._mine.any():
-            self.data.xfrc_applied[self._wire_bodies] -= self._mine
+            self.data.qfrc_applied -= self._mine
         self._mine[:] = 0.0
 
     # ------------------------------------------------------------------ one-step mobility
@@ -563,20 +575,58 @@ class CollisionMonitor:
         self._sat_cal = sat
         self._q_cal = self.data.qpos[self._bend_qadr].copy()
         self._sqrt_inv_d = np.sqrt(s.qLDiagInv).copy()   # for mj_solveM2 (half solves)
+        self._dense_factor()
+
+    def _dense_factor(self) -> None:
+        """``M_hat = U U^T`` densely for the penalty kernel, ``U`` upper triangular in the dof order,
+        so a point's Jacobian row, zero past the last dof that moves the point, stays so in its
+        solve with ``U``. MuJoCo's factor ``M_hat = L^T D L`` (``qLD`` in the CSR layout of ``M``:
+        unit lower ``L`` off the diagonal, ``D`` on it) gives ``U = L^T D^1/2``; checked once
+        against ``mj_fullM``, else (another layout) a Cholesky factor of the dof-reversed matrix."""
+        import mujoco
+
+        m, s = self.model, self._scratch
+        if self._ld_index is None:
+            rows = np.repeat(np.arange(m.nv), m.M_rownnz)
+            cols = np.asarray(m.M_colind, np.int64)
+            self._ld_index = (rows, cols, rows != cols, rows == cols)
+        rows, cols, off, diag = self._ld_index
+        sd = np.sqrt(1.0 / s.qLDiagInv)
+        ld = s.qLD
+        if self._ld_ok is not False:
+            self._Ut[rows[off], cols[off]] = ld[off] * sd[rows[off]]
+            self._Ut[rows[diag], rows[diag]] = sd[rows[diag]]
+            self._U[:] = self._Ut.T
+            if self._ld_ok is None:
+                full = np.zeros((m.nv, m.nv))
+                mujoco.mj_fullM(m, s, full)
+                self._ld_ok = bool(np.allclose(self._U @ self._Ut, full, rtol=1e-9, atol=1e-12 * np.abs(full).max()))
+            if self._ld_ok:
+                return
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, s, full)
+        rev = np.ascontiguousarray(full[::-1, ::-1])
+        mujoco.mju_cholFactor(rev, 1e-300)
+        self._U[:] = np.tril(rev)[::-1, ::-1]
+        self._Ut[:] = self._U.T
 
     def _saturated(self) -> tuple:
         """Which velocity servos are at their force limit now (clamped: no implicit damping)."""
+        if self._servo_lin is None:      # the affine force law of each servo, read once
+            m = self.model
+            self._servo_lin = [(a, dof, int(m.jnt_qposadr[int(m.actuator_trnid[a, 0])]),
+                                *(float(x) for x in (m.actuator_gainprm[a, 0], m.actuator_biasprm[a, 0],
+                                                     m.actuator_biasprm[a, 1], m.actuator_biasprm[a, 2],
+                                                     m.actuator_gear[a, 0])), lim, lo, hi)
+                               for a, dof, kv, lim, (lo, hi) in self._servos]
         d = self.data
+        ctrl, qpos, qvel = d.ctrl, d.qpos, d.qvel
         out = []
-        for a, dof, kv, lim, (lo, hi) in self._servos:
+        for a, dof, qadr, g0, b0, b1, b2, gear, lim, lo, hi in self._servo_lin:
             if not lim:
                 out.append(False)
                 continue
-            m = self.model
-            j = int(m.actuator_trnid[a, 0])
-            f = (m.actuator_gainprm[a, 0] * d.ctrl[a] + m.actuator_biasprm[a, 0]
-                 + m.actuator_biasprm[a, 1] * d.qpos[m.jnt_qposadr[j]] + m.actuator_biasprm[a, 2] * d.qvel[dof])
-            f *= m.actuator_gear[a, 0]
+            f = (g0 * ctrl[a] + b0 + b1 * qpos[qadr] + b2 * qvel[dof]) * gear
             out.append(bool(f <= lo or f >= hi))
         return tuple(out)
 
@@ -703,7 +753,7 @@ class CollisionMonitor:
                 self._active[cand] = (applied[cand] != 0.0).any(axis=1)
             else:
                 self._qmine = np.zeros(self.model.nv)
-            self._apply(applied)
+            self._apply(self._qmine)
         self._escaped_now = bool(o["escaped"].any())
         return dict(dist=dist, normal=normal, branch=branch, segment=segment, arcl=arcl, status=status,
                     region=region, clearance=clearance, pen=pen, applied=applied, finite=finite, walled=walled)
@@ -806,48 +856,78 @@ class CollisionMonitor:
         out[:, 2] = (v[:, 2] + w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]) / MM
 
     def _penalty(self, idx, n, p_m, free):
+        """The wall forces of the candidates ``idx`` (see :meth:`_penalty_numpy` for the equations):
+        one launch of the compiled penalty kernel (``_harness_kernels.penalty_kernel``), the NumPy
+        version where the kernel's active set did not settle."""
+        kern = self._kern
+        a = len(idx)
+        if kern is None or a > self.n_points:
+            return self._penalty_numpy(idx, n, p_m, free)
+        kern.pen_n[0] = a
+        kern.pen_cand[:a] = idx
+        kern.pen_normal[:a] = n
+        kern.pen_p[:a] = p_m
+        kern.pen_start[:a] = (self._was_active[idx] != 0) | (p_m > 0)
+        kern.pen_vfree[:] = free[1]
+        kern.cmd_penalty()
+        if kern.pen_status[0] != 0:
+            return self._penalty_numpy(idx, n, p_m, free)
+        self._qmine = kern.pen_qmine.copy()
+        return kern.pen_F[:a].copy()
+
+    def _penalty_numpy(self, idx, n, p_m, free):
         """Normal forces ``f >= 0`` of the springs ``f = k p' + c v'`` evaluated at the end of the step
         (implicit: ``p' = p + h v'``, ``v' = v_free - h G f``, with ``G`` the normal block of
         ``J M_hat^-1 J^T`` over the candidate points), then capped Coulomb friction (two passes, so
         that the normal forces see the friction's normal effect). Returns the point forces ``(k, 3)`` N.
 
-        Only MuJoCo's own kernels do the linear algebra (``mj_solveM`` / ``mj_solveM2`` on the tree
-        factorisation, ``mju_mulMatMatT``, ``mju_cholFactor``): no BLAS threads in the hot loop."""
+        The point Jacobians are never formed: their products come from MuJoCo's motion axes
+        (``cdof``) and the dof masks (:func:`_dof_masks`), a few small matrix products per step;
+        ``M_hat^-1`` is MuJoCo's (``mj_solveM`` / ``mj_solveM2`` on the tree factorisation,
+        ``mju_mulMatMatT``, ``mju_cholFactor``): no BLAS threads in the hot loop."""
         import mujoco
 
         m, d = self.model, self.data
         pp = self.penalty
         h = self.h
-        nv = m.nv
         a = len(idx)
-        J = np.zeros((a, 3, nv))
-        for i, j in enumerate(idx):
-            mujoco.mj_jac(m, d, J[i], None, self._pos_mm[j] * MM, int(self.chain.point_body[j]))
+        ang, lin = d.cdof[:, :3], d.cdof[:, 3:]
+        mask = self._dof_mask[idx]                                        # (a, nv)
+        r = self._pos_mm[idx] * MM - d.subtree_com[self._point_root[idx]]
+        ang_t, lin_t = ang.T, lin.T
+
+        def jt(F):          # J^T F over the candidates: (nv,)
+            return (mask * (F @ lin_t + _cross(r, F) @ ang_t)).sum(axis=0)
+
+        def jv(q):          # point velocities J q of joint velocities q (nv,): (a, 3)
+            w = mask * q
+            return w @ lin + _cross(w @ ang, r)
+
         qfree, vfree = free                   # this step's forces without the monitor's own (_free_velocity)
-        jn = np.einsum("ai,aiv->av", n, J)
+        jn = mask * (n @ lin_t + _cross(r, n) @ ang_t)                   # (a, nv) normal rows
         # G = jn M_hat^-1 jn^T = Y Y^T with Y = D^-1/2 L^-T jn^T (half solves: half the work of mj_solveM)
         Y = np.empty_like(jn)
         mujoco.mj_solveM2(m, self._scratch, Y, jn, self._sqrt_inv_d)
         G = np.empty((a, a))
         mujoco.mju_mulMatMatT(G, Y, Y)
         G = 0.5 * (G + G.T)
-        V = np.einsum("aiv,v->ai", J, vfree)
-        vn = np.einsum("ai,ai->a", V, n)
+        V = jv(vfree)
+        vn = (V * n).sum(axis=1)
         k = pp.stiffness_n_per_m
-        g = np.maximum(np.diag(G).copy(), 1e-300)
+        g = np.maximum(G.diagonal().copy(), 1e-300)
         w = 2.0 * pp.damping_ratio * np.sqrt(k / g) + h * k        # c + h k, c = 2 zeta sqrt(k m)
         # (I + h W G) f = k p + W v  <=>  (W^-1 + h G) f = W^-1 k p + v   (symmetric positive)
-        S = h * G + np.diag(1.0 / w)
+        S = h * G
+        S.flat[::a + 1] += 1.0 / w
         rhs0 = k * p_m / w + vn
         Ft = np.zeros((a, 3))
         # the active set starts from the points pushed last step and those inside the wall now
         f, act = _nonneg_cholsolve(S, rhs0, active=(self._was_active[idx] != 0) | (p_m > 0))
         if pp.friction > 0 and (f > 0).any():
             # velocity change of the normal response: h M_hat^-1 jn^T (-f)
-            dv = -h * self._solve(f @ jn)
-            Vn = V + np.einsum("aiv,v->ai", J, dv)
-            vt = Vn - np.einsum("ai,ai->a", Vn, n)[:, None] * n
-            sl = np.sqrt(np.einsum("ai,ai->a", vt, vt))
+            Vn = V + jv(-h * self._solve(f @ jn))
+            vt = Vn - (Vn * n).sum(axis=1)[:, None] * n
+            sl = np.sqrt((vt * vt).sum(axis=1))
             t = vt / np.maximum(sl, 1e-300)[:, None]
             # capped Coulomb: never more than what stops the sliding in one step (the normal
             # mobility standing in for the tangential one)
@@ -855,29 +935,21 @@ class CollisionMonitor:
             Ft = -ft[:, None] * t
             if pp.friction_normal_pass:
                 # the normal forces again, with the friction's effect on the normal speeds
-                dvt = h * self._solve(np.einsum("aiv,ai->v", J, Ft))
-                f, _ = _nonneg_cholsolve(S, rhs0 + np.einsum("av,v->a", jn, dvt), active=act)
-                fl = np.sqrt(np.einsum("ai,ai->a", Ft, Ft))
+                dvt = h * self._solve(jt(Ft))
+                f, _ = _nonneg_cholsolve(S, rhs0 + jn @ dvt, active=act)
+                fl = np.sqrt((Ft * Ft).sum(axis=1))
                 Ft *= np.minimum(1.0, pp.friction * f / np.maximum(fl, 1e-300))[:, None]
         F = -f[:, None] * n + Ft
-        self._qmine = np.einsum("aiv,ai->v", J, F)
+        self._qmine = jt(F)
         return F
 
-    def _apply(self, F):
-        """Set this monitor's share of ``xfrc_applied``: the point forces (p, 3) N as wrenches about
-        each body's centre of mass (the user's own applied forces are kept)."""
+    def _apply(self, q):
+        """Set this monitor's share of ``qfrc_applied`` to ``q`` (nv,) N / N m: the generalised force
+        ``J^T F`` of the point forces (what MuJoCo would make of them as ``xfrc_applied`` wrenches
+        at this configuration; the user's own applied forces are kept)."""
         d = self.data
-        new = np.zeros_like(self._mine)
-        if F.any():
-            rr = self._pos_mm * MM - d.xipos[self.chain.point_body]
-            W = np.empty((len(F), 6))
-            W[:, :3] = F
-            W[:, 3] = rr[:, 1] * F[:, 2] - rr[:, 2] * F[:, 1]
-            W[:, 4] = rr[:, 2] * F[:, 0] - rr[:, 0] * F[:, 2]
-            W[:, 5] = rr[:, 0] * F[:, 1] - rr[:, 1] * F[:, 0]
-            new[self._slot_ids] = np.add.reduceat(W, self._slot_starts, axis=0)
-        d.xfrc_applied[self._wire_bodies] += new - self._mine
-        self._mine = new
+        d.qfrc_applied += q - self._mine
+        self._mine[:] = q
 
     def _native(self):
         """MuJoCo contacts between wire and wall/sheath geoms: (force on the wire (p, 3) N, count (p,)).
@@ -941,15 +1013,37 @@ class CollisionMonitor:
     def _finish(self, pre):
         nf, nc = self._native()
         escaped = self._escaped_now
-        stable = bool(np.isfinite(self._pos_mm).all())
+        stable = math.isfinite(float(self._pos_mm.sum()))     # (a NaN or an infinity anywhere)
         self.steps += 1
         return WallContacts(
-            step=self.steps, time_s=self._time, point=np.arange(self.n_points), position_mm=self._pos_mm,
+            step=self.steps, time_s=self._time, point=self._point_ids.copy(), position_mm=self._pos_mm,
             normal=pre["normal"], distance_mm=pre["dist"], clearance_mm=pre["clearance"],
             penetration_mm=pre["pen"], branch=pre["branch"], segment=pre["segment"], arclength_mm=pre["arcl"],
             status=pre["status"], region=pre["region"], native_force_n=nf, native_count=nc,
             applied_force_n=pre["applied"], radius_mm=self.chain.radius_mm, escaped=escaped, stable=stable,
             margin_mm=self.margin_mm)
+
+
+def _cross(a, b):
+    """Row-wise cross product of two ``(k, 3)`` arrays (half the overhead of ``np.cross`` for small k)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _dof_masks(model, bodies) -> np.ndarray:
+    """``(len(bodies), nv)`` float64: 1 where the dof moves the body (a dof of the body or of one
+    of its ancestors), the sparsity of every point Jacobian on that body."""
+    nb = model.nbody
+    moves = np.zeros((nb, model.nv))
+    for b in range(1, nb):               # parents come before children in MuJoCo's body order
+        moves[b] = moves[model.body_parentid[b]]
+        a, k = int(model.body_dofadr[b]), int(model.body_dofnum[b])
+        if k:
+            moves[b, a:a + k] = 1.0
+    return moves[np.asarray(bodies, np.int64)]
 
 
 def _nonneg_cholsolve(S, b, tol: float = 1e-12, active=None):
@@ -964,10 +1058,19 @@ def _nonneg_cholsolve(S, b, tol: float = 1e-12, active=None):
 
     n = len(b)
     b = np.ascontiguousarray(b, dtype=np.float64)
+    chol_factor, chol_solve = mujoco.mju_cholFactor, mujoco.mju_cholSolve
+    scale = tol * max(1.0, float(np.abs(b).max()))
+    if active is None or active.all():
+        # the common case (every candidate pushes): one factorisation
+        L = S.copy()
+        chol_factor(L, 1e-300)
+        x = np.empty(n)
+        chol_solve(x, L, b)
+        if x.min() >= -scale:
+            np.maximum(x, 0.0, out=x)
+            return x, np.ones(n, bool)
     act = np.ones(n, bool) if active is None else np.array(active, bool)
     x = np.zeros(n)
-    scale = tol * max(1.0, float(np.abs(b).max()))
-    chol_factor, chol_solve = mujoco.mju_cholFactor, mujoco.mju_cholSolve
     for _ in range(2 * n + 4):
         sel = np.flatnonzero(act)
         x[:] = 0.0
@@ -1295,6 +1398,34 @@ class _MonitorKernels:
                     wp.float64(float(mon.penalty.speculative_frac) * r), wp.float64(near), self._active],
             outputs=[self._out[k] for k in out]))
 
+        # the query-mode response (CollisionMonitor._penalty): scratch sized for every point a candidate
+        nv = int(mon.model.nv)
+        pp = mon.penalty
+
+        def z(shape, dt=wp.float64):
+            return wp.zeros(shape, dtype=dt, device=cpu)
+
+        pen_in = {"n": z(1, wp.int32), "cand": z(n, wp.int32), "normal": z(n, wp.vec3d), "p": z(n),
+                  "start": z(n, wp.int32), "vfree": z(nv)}
+        pen_out = {"F": z(n, wp.vec3d), "qmine": z(nv), "status": z(1, wp.int32)}
+        for k_, a_ in (pen_in | pen_out).items():
+            setattr(self, f"pen_{k_}", a_.numpy())
+        cdof = wp.array(d.cdof, dtype=wp.float64, device=cpu, copy=False)
+        mask = wp.array(mon._dof_mask, dtype=wp.float64, device=cpu, copy=False)
+        ptop = wp.array(mon._point_top, dtype=wp.int32, device=cpu)
+        U = wp.array(mon._U, dtype=wp.float64, device=cpu, copy=False)
+        Ut = wp.array(mon._Ut, dtype=wp.float64, device=cpu, copy=False)
+        scratch = [z((n, nv)), z((n, nv)), z((n, n)), z((n, n)), z(n, wp.vec3d), z(n, wp.vec3d), z(n, wp.int32),
+                   z(n), z(n), z(n), z(n), z(n), z(n, wp.int32), z(n, wp.int32), z(nv), z(nv), z(nv)]
+        self._keep += [pen_in, pen_out, cdof, mask, ptop, U, Ut, scratch]
+        self.cmd_penalty = _Replay(wp.launch(
+            K.penalty_kernel, dim=1, device=cpu, record_cmd=True,
+            inputs=[pen_in["n"], pen_in["cand"], pen_in["normal"], pen_in["p"], pen_in["start"], self._pos, com,
+                    proot, cdof, mask, ptop, U, Ut, pen_in["vfree"], nv, wp.float64(mon.h),
+                    wp.float64(pp.stiffness_n_per_m), wp.float64(pp.damping_ratio), wp.float64(pp.friction),
+                    1 if pp.friction_normal_pass else 0, wp.float64(1e-12), *scratch],
+            outputs=[pen_out["F"], pen_out["qmine"], pen_out["status"]]))
+
     def points(self) -> None:
         """The wire points of the current poses into the query's input and :attr:`pos_mm`."""
         self.cmd_points()
@@ -1405,8 +1536,9 @@ class ContactLog:
         s["step_native_contacts"].append(int(wc.native_count.sum()))
         s["step_max_penetration_mm"].append(float(wc.penetration_mm.max()) if len(wc) else 0.0)
         if walled.any():
-            s["step_min_clearance_mm"].append(float(np.nanmin(wc.clearance_mm[walled])))
-            s["step_max_excursion_mm"].append(float(np.nanmax(wc.distance_mm[walled])))
+            # (fmin / fmax skip NaN like nanmin / nanmax, at a fraction of their overhead)
+            s["step_min_clearance_mm"].append(float(np.fmin.reduce(wc.clearance_mm[walled])))
+            s["step_max_excursion_mm"].append(float(np.fmax.reduce(wc.distance_mm[walled])))
         else:
             s["step_min_clearance_mm"].append(np.nan)
             s["step_max_excursion_mm"].append(-np.inf)

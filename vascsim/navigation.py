@@ -907,7 +907,7 @@ class Driver:
         if wc.escaped:
             st.reason = "escaped"
             return
-        if np.linalg.norm(T - self.path.target) <= self.tol or (s >= self.path.length_mm - self.tol and on_path):
+        if math.dist(T, self.path.target) <= self.tol or (s >= self.path.length_mm - self.tol and on_path):
             st.reason = "reached"
             return
         if st.phase == "settle":
