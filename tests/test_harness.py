@@ -410,6 +410,56 @@ def test_deterministic_for_a_seed(yscene):
     assert not np.array_equal(a.arrays["frame_points_mm"], c.arrays["frame_points_mm"])
 
 
+def test_compiled_penalty_solve_matches_the_numpy_one(yscene, monkeypatch):
+    """The query mode's wall response comes from one Warp kernel (``penalty_kernel``); the NumPy
+    solve (``_penalty_numpy``, MuJoCo's sparse solves and the per-point Jacobians) is the reference:
+    same forces and generalised forces to round-off on every step of a run with contacts and friction,
+    and the fallback (the kernel's active set not settled) gives the reference's answer."""
+    import vascsim.harness as H
+
+    seen = {"calls": 0, "multi": 0, "friction": 0, "fallback": 0}
+    kernel_penalty = H.CollisionMonitor._penalty
+
+    def checked(self, idx, n, p_m, free):
+        F = kernel_penalty(self, idx, n, p_m, free)
+        q = self._qmine.copy()
+        F_ref = self._penalty_numpy(idx, n, p_m, free)
+        scale = max(float(np.abs(F_ref).max()), 1e-9)
+        np.testing.assert_allclose(F, F_ref, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(q, self._qmine, rtol=0, atol=1e-9 * max(float(np.abs(self._qmine).max()), 1e-12))
+        # the dense factor the kernel uses is M_hat
+        if seen["calls"] == 0:
+            full = np.zeros((self.model.nv, self.model.nv))
+            mujoco.mj_fullM(self.model, self._scratch, full)
+            np.testing.assert_allclose(self._U @ self._Ut, full, rtol=0, atol=1e-12 * np.abs(full).max())
+        seen["calls"] += 1
+        seen["multi"] += len(idx) >= 3
+        fn = (F_ref * n).sum(axis=1)
+        seen["friction"] += bool(np.any(np.linalg.norm(F_ref - fn[:, None] * n, axis=1) > 0))
+        return F
+
+    monkeypatch.setattr(H.CollisionMonitor, "_penalty", checked)
+    run_scenario(yscene, target=2, mode="query", steps=900, seed=3, drive=FAST)
+    assert seen["calls"] > 100 and seen["multi"] > 10 and seen["friction"] > 10, seen
+
+    # the fallback: a kernel whose active set did not settle hands over to the NumPy solve
+    monkeypatch.setattr(H.CollisionMonitor, "_penalty", kernel_penalty)
+    model, data, mon = _monitor(yscene)
+    data.ctrl[mon.chain.push_actuator] = 0.03
+    mon.step(400)
+    kern = mon._kern
+    replay = kern.cmd_penalty
+
+    def unsettled():
+        replay()
+        kern.pen_status[0] = 1
+        seen["fallback"] += 1
+
+    kern.cmd_penalty = unsettled
+    out = mon.step(200)
+    assert seen["fallback"] > 0 and out.stable and not out.escaped
+
+
 def test_native_and_query_side_by_side(yscene, capsys):
     """Same scenario in both modes: both reach, paths agree within the vessel, the query mode's
     penalty keeps the wire closer to the lumen than MuJoCo's soft contacts."""
