@@ -35,6 +35,34 @@ def wire_points_kernel(
 
 
 @wp.kernel
+def near_ends_kernel(
+    pos_mm: wp.array(dtype=wp.vec3d),            # this wire's points, mm
+    n_points: int,
+    end_p: wp.array(dtype=wp.vec3d),
+    end_r: wp.array(dtype=wp.float64),
+    n_ends: int,
+    radius: wp.float64,
+    # Out: the ends whose ball (end radius + wire radius) meets the wire's bounding box
+    end_idx: wp.array(dtype=wp.int32),
+    n_on: wp.array(dtype=wp.int32),
+):
+    lo = pos_mm[0]
+    hi = pos_mm[0]
+    for i in range(1, n_points):
+        lo = wp.min(lo, pos_mm[i])
+        hi = wp.max(hi, pos_mm[i])
+    k = int(0)
+    for e in range(n_ends):
+        c = end_p[e]
+        gap = wp.max(wp.max(lo - c, c - hi), wp.vec3d())
+        reach = end_r[e] + radius
+        if wp.dot(gap, gap) <= reach * reach:
+            end_idx[k] = e
+            k += 1
+    n_on[0] = k
+
+
+@wp.kernel
 def classify_kernel(
     # In: this step's points and the query's answers (slots lo .. lo + n)
     pos_mm: wp.array(dtype=wp.vec3d),

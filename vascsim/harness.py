@@ -419,6 +419,8 @@ class CollisionMonitor:
         self._scratch = mujoco.MjData(model)
         self._servos = _velocity_servos(model)
         self._servo_lin = None
+        self._limited_servos = any(lim for _, _, _, lim, _ in self._servos)   # (else never saturated)
+        self._sv_in, self._sv_out = np.zeros((1, model.nv)), np.zeros((1, model.nv))
         self._point_ids = np.arange(self.n_points)
         self._sat_cal = ()
         self._bend_qadr = np.array([model.jnt_qposadr[j] for j in range(model.njnt)
@@ -633,7 +635,7 @@ class CollisionMonitor:
     def _needs_calibration(self) -> bool:
         if not self._calibrated or self._since_cal >= self.penalty.recalibrate_every:
             return True
-        if self._servos and self._saturated() != self._sat_cal:
+        if self._limited_servos and self._saturated() != self._sat_cal:
             return True
         if len(self._bend_qadr):
             dq = np.abs(self.data.qpos[self._bend_qadr] - self._q_cal).max()
@@ -645,10 +647,14 @@ class CollisionMonitor:
         """``M_hat^-1 y`` for ``y`` of shape ``(nv,)`` or ``(r, nv)``."""
         import mujoco
 
-        y2 = np.ascontiguousarray(np.atleast_2d(y), dtype=np.float64)
+        if y.ndim == 1:       # the hot loop's case: preallocated (1, nv) rows
+            self._sv_in[0] = y
+            mujoco.mj_solveM(self.model, self._scratch, self._sv_out, self._sv_in)
+            return self._sv_out[0].copy()
+        y2 = np.ascontiguousarray(y, dtype=np.float64)
         x = np.empty_like(y2)
         mujoco.mj_solveM(self.model, self._scratch, x, y2)
-        return x[0] if np.ndim(y) == 1 else x
+        return x
 
     # ------------------------------------------------------------------ stepping
     def step(self, n: int = 1) -> "WallContacts":
@@ -720,18 +726,18 @@ class CollisionMonitor:
             o = self._with_velocity(free[1], lambda: self._kern.classify(P, has_vel=True))
         else:
             o = self._kern.classify(P, has_vel=False)
-        dist, normal, clearance, pen, walled, finite = (o["dist"], o["normal"], o["clearance"], o["pen"],
-                                                        o["walled"], o["finite"])
+        dist, normal, clearance, pen = o["dist"], o["normal"], o["clearance"], o["pen"]
         branch, segment, arcl, status, region = o["branch"], o["segment"], o["arcl"], o["status"], o["region"]
+        flags = o["flags"]
         applied = np.zeros((self.n_points, 3))
         if self.mode == "query":
             # candidates (in the kernel): vessel and sheath points penetrating now, closer than the
             # activation margin plus what they can travel within this step, or pushed in the last step
-            cand = np.flatnonzero(o["cand"])
+            cand = np.flatnonzero(flags & 4)
             self._was_active[:] = self._active
             self._active[:] = 0
             if len(cand):
-                fast = o["fast"]
+                fast = (flags & 16) != 0
                 nc, pc = self._speculative(cand, normal, dist, region, free, fast)
                 applied[cand] = self._penalty(cand, nc, pc, free)
                 # the wall forces move the wire too (a push at one point swings its neighbours):
@@ -754,9 +760,9 @@ class CollisionMonitor:
             else:
                 self._qmine = np.zeros(self.model.nv)
             self._apply(self._qmine)
-        self._escaped_now = bool(o["escaped"].any())
+        self._escaped_now = bool((flags & 8).any())
         return dict(dist=dist, normal=normal, branch=branch, segment=segment, arcl=arcl, status=status,
-                    region=region, clearance=clearance, pen=pen, applied=applied, finite=finite, walled=walled)
+                    region=region, clearance=clearance, pen=pen, applied=applied)
 
     def _free_velocity(self, fresh: bool):
         """This step's generalised force without the monitor's own and the velocity it gives at the
@@ -1261,11 +1267,14 @@ class _QueryStage:
             self.host = self._host
 
     def run(self, *, warm: bool) -> None:
+        if not self.n:
+            return
+        if self.on_cpu and warm and self.cmd is not None:     # the hot loop: one replayed launch
+            self.cmd()
+            return
         from .query import _wp
 
         wp = _wp()
-        if not self.n:
-            return
         if not self.on_cpu:
             wp.copy(self.pts_dev, self.pts_host)
         if warm and self.cmd is None and not self._tried:
@@ -1370,6 +1379,12 @@ class _MonitorKernels:
         self._end_idx = wp.zeros(m, dtype=wp.int32, device=cpu)
         self._n_on = wp.zeros(1, dtype=wp.int32, device=cpu)
         self.end_idx, self.n_on = self._end_idx.numpy(), self._n_on.numpy()
+        self.cmd_ends = None
+        if ne:
+            self.cmd_ends = _Replay(wp.launch(
+                K.near_ends_kernel, dim=1, device=cpu, record_cmd=True,
+                inputs=[self._pos, n, ends[0], ends[2], ne, wp.float64(float(ch.radius_mm))],
+                outputs=[self._end_idx, self._n_on]))
         self._has_vel = wp.zeros(1, dtype=wp.int32, device=cpu)
         self.has_vel = self._has_vel.numpy()
         cvel = wp.array(d.cvel, dtype=wp.float64, device=cpu, copy=False)
@@ -1435,23 +1450,15 @@ class _MonitorKernels:
         their memory) and the flags as bool arrays. ``P``: this step's :attr:`pos_mm` copy;
         ``has_vel``: ``data.cvel`` holds the body velocities of this step's free joint velocities.
         ``flags_only``: return only the candidate flags (a bool copy), for a re-check of the rule."""
-        ne = len(self._end_r)
-        if ne:
+        if self.cmd_ends is not None:
             # open ends within reach of the wire's bounding box (a whole-brain tree has ~80)
-            lo_b, hi_b = P.min(axis=0), P.max(axis=0)
-            gap = np.maximum(0.0, np.maximum(lo_b - self._end_p, self._end_p - hi_b))
-            e = np.flatnonzero((gap * gap).sum(axis=1) <= (self._end_r + self.radius) ** 2)
-            self.end_idx[:len(e)] = e
-            self.n_on[0] = len(e)
+            self.cmd_ends()
         self.has_vel[0] = 1 if has_vel else 0
         self.cmd_classify()
         if flags_only:
             return (self.out["flags"] & 4) != 0
-        o = {k: a.copy() for k, a in self.out.items() if k != "flags"}
-        f = self.out["flags"]
-        o["walled"], o["finite"] = (f & 1) != 0, (f & 2) != 0
-        o["cand"], o["escaped"], o["fast"] = (f & 4) != 0, (f & 8) != 0, (f & 16) != 0
-        return o
+        # copies (the records keep them); the flags: bit 0 walled, 1 finite, 2 candidate, 3 escaped, 4 fast
+        return {k: a.copy() for k, a in self.out.items()}
 
 
 class MonitorBatch:
