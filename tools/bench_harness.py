@@ -3,7 +3,7 @@ whole-brain scene, both collision modes, next to CathSim's low_tort phantom with
 (plain MuJoCo, its own contacts), measured in the same run.
 
     .venv/bin/python tools/bench_harness.py [--steps 3000] [--wire 0.014] [--repeats 2]
-        [--device cpu|cuda:0] [--wires K] [--cache DIR] [--json OUT]
+        [--device cpu|cuda:0] [--wires K] [--cache DIR] [--json OUT] [--timestep S] [--cases query,cathsim]
 
 Cases (each in this process, interleaved over ``--repeats``):
 
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -196,6 +197,10 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-dir", default=None, metavar="DIR",
                     help="run only the batch case from a folder written by --export-batch (no BraVa build)")
     ap.add_argument("--batch-steps", type=int, default=None, help="steps of the batch case (default steps // 5, >= 200)")
+    ap.add_argument("--timestep", type=float, default=None,
+                    help="step in seconds for every case, ours and CathSim alike (default: the scene's, 1 ms)")
+    ap.add_argument("--cases", default="query,native,bare,cathsim",
+                    help="comma list of the cases to run (default all: query,native,bare,cathsim)")
     args = ap.parse_args(argv)
     if args.batch_dir:
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -229,12 +234,34 @@ def main(argv=None) -> int:
     cath = cathsim_model(args.wire, scene_dir / "scene.xml")
     info = {"ours": {"ngeom": int(ours.ngeom), "nv": int(ours.nv), "lumen_primitives": int(len(scene.lumen["lumen_p0"]))},
             "cathsim": {"ngeom": int(cath.ngeom), "nv": int(cath.nv)}}
-    res = {k: [] for k in ("ours query", "ours native", "ours bare", "cathsim")}
+    if args.timestep is not None:
+        from vascsim.scenario import lean_model
+
+        if not (args.timestep > 0 and math.isfinite(args.timestep)):
+            print(f"bench_harness: --timestep {args.timestep!r}: expected a positive number of seconds", file=sys.stderr)
+            return 2
+        if scene.lean is None:
+            scene.lean = lean_model(scene) or False
+        for m in (scene.model, scene.lean, ours, cath):
+            if m is not False:
+                m.opt.timestep = args.timestep
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    known = ("query", "native", "bare", "cathsim")
+    if not cases or any(c not in known for c in cases):
+        print(f"bench_harness: --cases {args.cases!r}: expected a comma list of {', '.join(known)}", file=sys.stderr)
+        return 2
+    if "cathsim" not in cases:
+        cases.append("cathsim")          # every figure is next to the peer of the same run
+    run = {"query": lambda: harness_case(scene, "query", args.steps, args.speed_m_s),
+           "cathsim": lambda: plain_push(cath, args.steps, args.speed_m_s),
+           "native": lambda: harness_case(scene, "native", args.steps, args.speed_m_s),
+           "bare": lambda: plain_push(ours, args.steps, args.speed_m_s)}
+    name = {"query": "ours query", "native": "ours native", "bare": "ours bare", "cathsim": "cathsim"}
+    res = {name[c]: [] for c in known if c in cases}
     for rep in range(args.repeats):
-        res["ours query"].append(harness_case(scene, "query", args.steps, args.speed_m_s))
-        res["cathsim"].append(plain_push(cath, args.steps, args.speed_m_s))
-        res["ours native"].append(harness_case(scene, "native", args.steps, args.speed_m_s))
-        res["ours bare"].append(plain_push(ours, args.steps, args.speed_m_s))
+        for c in known:
+            if c in cases:
+                res[name[c]].append(run[c]())
         print(f"[bench] repeat {rep + 1}/{args.repeats} done", file=sys.stderr)
     best = {k: max(v, key=lambda r: r["steps_per_second"]) for k, v in res.items()}
     wires = max(int(x) for x in str(args.wires).split(","))
@@ -248,13 +275,13 @@ def main(argv=None) -> int:
           f"{h * 1e3:g} ms, best of {args.repeats}; CathSim low_tort: {info['cathsim']['ngeom']} geoms\n")
     print("| case | steps/s | CPU steps/s | x real time | point queries/s | vs CathSim |")
     print("|---|---|---|---|---|---|")
-    for k in ("ours query", "ours native", "ours bare", "cathsim"):
+    for k in [k for k in ("ours query", "ours native", "ours bare", "cathsim") if k in best]:
         r = best[k]
         pq = r.get("point_queries_per_second")
         print(f"| {k} | {r['steps_per_second']:.0f} | {r['cpu_steps_per_second']:.0f} | "
               f"{r['steps_per_second'] * h:.2f} | {'' if pq is None else f'{pq:.3g}'} | "
               f"{r['steps_per_second'] / cs:.2f} |")
-    for k in ("ours query", "ours native"):
+    for k in [k for k in ("ours query", "ours native") if k in best]:
         t = best[k]["time_per_step_us"]
         print(f"{k}: per step {t} us wall, {best[k]['cpu_time_per_step_us']} us CPU; stop {best[k]['stop_reason']} at {best[k]['progress_mm']:.1f} mm; "
               f"penetration max {best[k]['max_penetration_mm']:.3f} mm p95 {best[k]['p95_penetration_mm']:.4f} mm")
