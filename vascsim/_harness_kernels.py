@@ -238,27 +238,6 @@ def _dot_rr(A: wp.array2d(dtype=wp.float64), ra: int, B: wp.array2d(dtype=wp.flo
 
 
 @wp.func
-def _dot_rv(A: wp.array2d(dtype=wp.float64), ra: int, x: wp.array(dtype=wp.float64), j0: int,
-            j1: int) -> wp.float64:
-    # sum_j A[ra, j] x[j] over j0 <= j < j1 (as _dot_rr)
-    s0 = wp.float64(0.0)
-    s1 = wp.float64(0.0)
-    s2 = wp.float64(0.0)
-    s3 = wp.float64(0.0)
-    j = j0
-    while j + 4 <= j1:
-        s0 += A[ra, j] * x[j]
-        s1 += A[ra, j + 1] * x[j + 1]
-        s2 += A[ra, j + 2] * x[j + 2]
-        s3 += A[ra, j + 3] * x[j + 3]
-        j += 4
-    while j < j1:
-        s0 += A[ra, j] * x[j]
-        j += 1
-    return (s0 + s1) + (s2 + s3)
-
-
-@wp.func
 def _solve_u(U: wp.array2d(dtype=wp.float64), y: wp.array2d(dtype=wp.float64), row: int, top: int,
              x: wp.array2d(dtype=wp.float64)):
     # x[row, :top+1] = U^-1 y[row, :top+1] (back substitution; the entries past top are zero)
@@ -269,13 +248,15 @@ def _solve_u(U: wp.array2d(dtype=wp.float64), y: wp.array2d(dtype=wp.float64), r
 
 @wp.func
 def _solve_m(U: wp.array2d(dtype=wp.float64), Ut: wp.array2d(dtype=wp.float64), y: wp.array(dtype=wp.float64),
-             nv: int, z: wp.array(dtype=wp.float64), x: wp.array(dtype=wp.float64)):
-    # x = M_hat^-1 y = U^-T U^-1 y (z: scratch; Ut = U^T, so both passes read rows)
+             nv: int, z: wp.array2d(dtype=wp.float64), xw: wp.array2d(dtype=wp.float64),
+             x: wp.array(dtype=wp.float64)):
+    # x = M_hat^-1 y = U^-T U^-1 y (z, xw: (1, nv) scratch rows; Ut = U^T, so both passes read rows)
     for ii in range(nv):
         i = nv - 1 - ii
-        z[i] = (y[i] - _dot_rv(U, i, z, i + 1, nv)) / U[i, i]
+        z[0, i] = (y[i] - _dot_rr(U, i, z, 0, i + 1, nv)) / U[i, i]
     for i in range(nv):
-        x[i] = (z[i] - _dot_rv(Ut, i, x, 0, i)) / U[i, i]
+        xw[0, i] = (z[0, i] - _dot_rr(Ut, i, xw, 0, 0, i)) / U[i, i]
+        x[i] = xw[0, i]
 
 
 @wp.func
@@ -412,7 +393,8 @@ def penalty_kernel(
     act: wp.array(dtype=wp.int32),
     sel: wp.array(dtype=wp.int32),
     tv: wp.array(dtype=wp.float64),
-    tz: wp.array(dtype=wp.float64),
+    tz: wp.array2d(dtype=wp.float64),
+    tx: wp.array2d(dtype=wp.float64),
     dv: wp.array(dtype=wp.float64),
     # Out: point forces (N) of the candidates, their generalised force J^T F, status (0 solved,
     # 1 / 2 the first / second active-set solve did not settle: the caller falls back)
@@ -471,7 +453,7 @@ def penalty_kernel(
         for i in range(na):
             for v in range(top[i] + 1):
                 tv[v] -= h * f[i] * JN[i, v]
-        _solve_m(U, Ut, tv, nv, tz, dv)
+        _solve_m(U, Ut, tv, nv, tz, tx, dv)
         for i in range(na):
             n = cn[i]
             vn = V[i] + _point_vel(cdof, mask, cand[i], top[i], dv, R[i])
@@ -483,7 +465,7 @@ def penalty_kernel(
         if normal_pass != 0:
             # the normal forces again, with the friction's effect on the normal speeds
             _jt(cdof, mask, cand, top, R, F, na, nv, tv)
-            _solve_m(U, Ut, tv, nv, tz, dv)
+            _solve_m(U, Ut, tv, nv, tz, tx, dv)
             bmax2 = wp.float64(1.0)
             for i in range(na):
                 s = rhs0[i]

@@ -1431,7 +1431,7 @@ class _MonitorKernels:
         U = wp.array(mon._U, dtype=wp.float64, device=cpu, copy=False)
         Ut = wp.array(mon._Ut, dtype=wp.float64, device=cpu, copy=False)
         scratch = [z((n, nv)), z((n, nv)), z((n, n)), z((n, n)), z(n, wp.vec3d), z(n, wp.vec3d), z(n, wp.int32),
-                   z(n), z(n), z(n), z(n), z(n), z(n, wp.int32), z(n, wp.int32), z(nv), z(nv), z(nv)]
+                   z(n), z(n), z(n), z(n), z(n), z(n, wp.int32), z(n, wp.int32), z(nv), z((1, nv)), z((1, nv)), z(nv)]
         self._keep += [pen_in, pen_out, cdof, mask, ptop, U, Ut, scratch]
         self.cmd_penalty = _Replay(wp.launch(
             K.penalty_kernel, dim=1, device=cpu, record_cmd=True,
