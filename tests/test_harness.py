@@ -441,6 +441,15 @@ def test_compiled_penalty_solve_matches_the_numpy_one(yscene, monkeypatch):
     monkeypatch.setattr(H.CollisionMonitor, "_penalty", checked)
     run_scenario(yscene, target=2, mode="query", steps=900, seed=3, drive=FAST)
     assert seen["calls"] > 100 and seen["multi"] > 10 and seen["friction"] > 10, seen
+    # the kernel's general path (dof by dof, for a model whose points are not moved by a prefix of
+    # the dofs, e.g. two wires): the wire alone is a chain, so force it
+    model, data, mon = _monitor(yscene)
+    assert mon._dof_prefix
+    mon._dof_prefix = False
+    data.ctrl[mon.chain.push_actuator] = 0.03
+    calls = seen["calls"]
+    mon.step(500)
+    assert seen["calls"] - calls > 50 and mon._kern is not None
 
     # the fallback: a kernel whose active set did not settle hands over to the NumPy solve
     monkeypatch.setattr(H.CollisionMonitor, "_penalty", kernel_penalty)

@@ -349,6 +349,60 @@ def _jt(cdof: wp.array2d(dtype=wp.float64), mask: wp.array2d(dtype=wp.float64), 
                                     + tq[0] * cdof[v, 0] + tq[1] * cdof[v, 1] + tq[2] * cdof[v, 2])
 
 
+@wp.func
+def _prefix_sums(cdof: wp.array2d(dtype=wp.float64), q: wp.array(dtype=wp.float64), nv: int,
+                 PW: wp.array(dtype=wp.vec3d), PL: wp.array(dtype=wp.vec3d)):
+    # PW[v], PL[v] = sum over u <= v of q[u] (angular, linear) cdof[u]: a point moved by the dofs
+    # 0..t (a chain) moves at PL[t] + PW[t] x r for joint velocities q
+    w = wp.vec3d()
+    l = wp.vec3d()
+    for v in range(nv):
+        w += q[v] * wp.vec3d(cdof[v, 0], cdof[v, 1], cdof[v, 2])
+        l += q[v] * wp.vec3d(cdof[v, 3], cdof[v, 4], cdof[v, 5])
+        PW[v] = w
+        PL[v] = l
+
+
+@wp.func
+def _vel(prefix: int, cdof: wp.array2d(dtype=wp.float64), mask: wp.array2d(dtype=wp.float64), pidx: int, top: int,
+         q: wp.array(dtype=wp.float64), PW: wp.array(dtype=wp.vec3d), PL: wp.array(dtype=wp.vec3d),
+         r: wp.vec3d) -> wp.vec3d:
+    # J q of the point: from the prefix sums (chain: the point's dofs are 0..top) or dof by dof
+    if prefix != 0:
+        if top < 0:
+            return wp.vec3d()
+        return PL[top] + wp.cross(PW[top], r)
+    return _point_vel(cdof, mask, pidx, top, q, r)
+
+
+@wp.func
+def _jt_any(prefix: int, cdof: wp.array2d(dtype=wp.float64), mask: wp.array2d(dtype=wp.float64),
+            cand: wp.array(dtype=wp.int32), top: wp.array(dtype=wp.int32), R: wp.array(dtype=wp.vec3d),
+            Fv: wp.array(dtype=wp.vec3d), na: int, nv: int, SF: wp.array(dtype=wp.vec3d),
+            ST: wp.array(dtype=wp.vec3d), out: wp.array(dtype=wp.float64)):
+    # out = J^T F; for a chain, dof v feels the forces (and their moments) of the points with top >= v:
+    # sums over the points bucketed by top, accumulated from the tip
+    if prefix == 0:
+        _jt(cdof, mask, cand, top, R, Fv, na, nv, out)
+        return
+    for v in range(nv):
+        SF[v] = wp.vec3d()
+        ST[v] = wp.vec3d()
+    for i in range(na):
+        t = top[i]
+        if t >= 0:
+            SF[t] = SF[t] + Fv[i]
+            ST[t] = ST[t] + wp.cross(R[i], Fv[i])
+    aF = wp.vec3d()
+    aT = wp.vec3d()
+    for vv in range(nv):
+        v = nv - 1 - vv
+        aF += SF[v]
+        aT += ST[v]
+        out[v] = (aF[0] * cdof[v, 3] + aF[1] * cdof[v, 4] + aF[2] * cdof[v, 5]
+                  + aT[0] * cdof[v, 0] + aT[1] * cdof[v, 1] + aT[2] * cdof[v, 2])
+
+
 @wp.kernel
 def penalty_kernel(
     # In: this solve's candidates (first n_cand[0] slots): point ids, outward normals, penetration (m),
@@ -366,6 +420,7 @@ def penalty_kernel(
     cdof: wp.array2d(dtype=wp.float64),
     mask: wp.array2d(dtype=wp.float64),
     point_top: wp.array(dtype=wp.int32),
+    prefix: int,                                 # 1: every point's dofs are 0..top (a chain)
     # In: M_hat = U U^T (refreshed at each calibration), this step's free joint velocities
     U: wp.array2d(dtype=wp.float64),
     Ut: wp.array2d(dtype=wp.float64),
@@ -396,6 +451,11 @@ def penalty_kernel(
     tz: wp.array2d(dtype=wp.float64),
     tx: wp.array2d(dtype=wp.float64),
     dv: wp.array(dtype=wp.float64),
+    PW: wp.array(dtype=wp.vec3d),
+    PL: wp.array(dtype=wp.vec3d),
+    SF: wp.array(dtype=wp.vec3d),
+    ST: wp.array(dtype=wp.vec3d),
+    Fn: wp.array(dtype=wp.vec3d),
     # Out: point forces (N) of the candidates, their generalised force J^T F, status (0 solved,
     # 1 / 2 the first / second active-set solve did not settle: the caller falls back)
     F: wp.array(dtype=wp.vec3d),
@@ -405,6 +465,8 @@ def penalty_kernel(
     na = n_cand[0]
     status[0] = 0
     zero = wp.float64(0.0)
+    if prefix != 0:
+        _prefix_sums(cdof, vfree, nv, PW, PL)
     # normal rows of the Jacobians and the points' free velocities
     for i in range(na):
         p = cand[i]
@@ -414,12 +476,10 @@ def penalty_kernel(
         rn = wp.cross(r, n)
         tp = point_top[p]
         top[i] = tp
-        for v in range(nv):
-            JN[i, v] = zero
-        for v in range(tp + 1):
+        for v in range(tp + 1):       # (entries past top are never read)
             JN[i, v] = mask[p, v] * (n[0] * cdof[v, 3] + n[1] * cdof[v, 4] + n[2] * cdof[v, 5]
                                      + rn[0] * cdof[v, 0] + rn[1] * cdof[v, 1] + rn[2] * cdof[v, 2])
-        V[i] = _point_vel(cdof, mask, p, tp, vfree, r)
+        V[i] = _vel(prefix, cdof, mask, p, tp, vfree, PW, PL, r)
         _solve_u(U, JN, i, tp, Y)
     # G = Y Y^T (rows of Y past top are zero); S = h G + diag(1 / w)
     bmax = wp.float64(1.0)
@@ -447,16 +507,16 @@ def penalty_kernel(
         if f[i] > zero:
             anyf = 1
     if mu > zero and anyf != 0:
-        # velocity change of the normal response: h M_hat^-1 jn^T (-f)
-        for v in range(nv):
-            tv[v] = zero
+        # velocity change of the normal response: h M_hat^-1 J^T (-f n)
         for i in range(na):
-            for v in range(top[i] + 1):
-                tv[v] -= h * f[i] * JN[i, v]
+            Fn[i] = -h * f[i] * cn[i]
+        _jt_any(prefix, cdof, mask, cand, top, R, Fn, na, nv, SF, ST, tv)
         _solve_m(U, Ut, tv, nv, tz, tx, dv)
+        if prefix != 0:
+            _prefix_sums(cdof, dv, nv, PW, PL)
         for i in range(na):
             n = cn[i]
-            vn = V[i] + _point_vel(cdof, mask, cand[i], top[i], dv, R[i])
+            vn = V[i] + _vel(prefix, cdof, mask, cand[i], top[i], dv, PW, PL, R[i])
             vt = vn - wp.dot(vn, n) * n
             sl = wp.length(vt)
             t = vt / wp.max(sl, wp.float64(1e-300))
@@ -464,13 +524,13 @@ def penalty_kernel(
             F[i] = -ft * t
         if normal_pass != 0:
             # the normal forces again, with the friction's effect on the normal speeds
-            _jt(cdof, mask, cand, top, R, F, na, nv, tv)
+            _jt_any(prefix, cdof, mask, cand, top, R, F, na, nv, SF, ST, tv)
             _solve_m(U, Ut, tv, nv, tz, tx, dv)
+            if prefix != 0:
+                _prefix_sums(cdof, dv, nv, PW, PL)
             bmax2 = wp.float64(1.0)
             for i in range(na):
-                s = rhs0[i]
-                for v in range(top[i] + 1):
-                    s += h * JN[i, v] * dv[v]
+                s = rhs0[i] + h * wp.dot(cn[i], _vel(prefix, cdof, mask, cand[i], top[i], dv, PW, PL, R[i]))
                 rhs[i] = s
                 bmax2 = wp.max(bmax2, wp.abs(s))
             if _nnls(S, rhs, na, tol * bmax2, act, sel, C, xs, f) != 0:
@@ -481,4 +541,4 @@ def penalty_kernel(
                 F[i] = F[i] * wp.min(wp.float64(1.0), mu * f[i] / wp.max(fl, wp.float64(1e-300)))
     for i in range(na):
         F[i] = F[i] - f[i] * cn[i]
-    _jt(cdof, mask, cand, top, R, F, na, nv, qmine)
+    _jt_any(prefix, cdof, mask, cand, top, R, F, na, nv, SF, ST, qmine)

@@ -440,6 +440,9 @@ class CollisionMonitor:
         self._dof_mask = _dof_masks(model, self.chain.point_body)
         nz = self._dof_mask != 0
         self._point_top = np.where(nz.any(axis=1), model.nv - 1 - np.argmax(nz[:, ::-1], axis=1), -1).astype(np.int32)
+        # a chain (the wire alone): every point is moved by the dofs 0..top, so the penalty kernel's
+        # point velocities and generalised forces are prefix / suffix sums over the dofs
+        self._dof_prefix = bool(np.all(nz == (np.arange(model.nv)[None, :] <= self._point_top[:, None])))
         self._U = np.zeros((model.nv, model.nv))    # M_hat = U U^T, U upper (dense; calibrate)
         self._Ut = np.zeros((model.nv, model.nv))   # U^T (rows of it are U's columns)
         self._ld_index, self._ld_ok = None, None
@@ -1431,12 +1434,13 @@ class _MonitorKernels:
         U = wp.array(mon._U, dtype=wp.float64, device=cpu, copy=False)
         Ut = wp.array(mon._Ut, dtype=wp.float64, device=cpu, copy=False)
         scratch = [z((n, nv)), z((n, nv)), z((n, n)), z((n, n)), z(n, wp.vec3d), z(n, wp.vec3d), z(n, wp.int32),
-                   z(n), z(n), z(n), z(n), z(n), z(n, wp.int32), z(n, wp.int32), z(nv), z((1, nv)), z((1, nv)), z(nv)]
+                   z(n), z(n), z(n), z(n), z(n), z(n, wp.int32), z(n, wp.int32), z(nv), z((1, nv)), z((1, nv)), z(nv),
+                   z(nv, wp.vec3d), z(nv, wp.vec3d), z(nv, wp.vec3d), z(nv, wp.vec3d), z(n, wp.vec3d)]
         self._keep += [pen_in, pen_out, cdof, mask, ptop, U, Ut, scratch]
         self.cmd_penalty = _Replay(wp.launch(
             K.penalty_kernel, dim=1, device=cpu, record_cmd=True,
             inputs=[pen_in["n"], pen_in["cand"], pen_in["normal"], pen_in["p"], pen_in["start"], self._pos, com,
-                    proot, cdof, mask, ptop, U, Ut, pen_in["vfree"], nv, wp.float64(mon.h),
+                    proot, cdof, mask, ptop, int(mon._dof_prefix), U, Ut, pen_in["vfree"], nv, wp.float64(mon.h),
                     wp.float64(pp.stiffness_n_per_m), wp.float64(pp.damping_ratio), wp.float64(pp.friction),
                     1 if pp.friction_normal_pass else 0, wp.float64(1e-12), *scratch],
             outputs=[pen_out["F"], pen_out["qmine"], pen_out["status"]]))
