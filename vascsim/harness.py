@@ -412,8 +412,6 @@ class CollisionMonitor:
         order_ok = np.all(np.diff(self._point_slot) >= 0)
         if not order_ok:  # the chain's bodies are numbered base to tip in every MuJoCo model
             raise InputError(f"prefix={prefix!r}: the wire's bodies are not ordered base to tip")
-        self._slot_starts = np.concatenate([[0], np.nonzero(np.diff(self._point_slot))[0] + 1])
-        self._slot_ids = self._point_slot[self._slot_starts]
         self._mine = np.zeros(model.nv)            # this monitor's share of data.qfrc_applied
         self._calibrated = False
         self._scratch = mujoco.MjData(model)
