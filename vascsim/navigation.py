@@ -879,9 +879,12 @@ class Driver:
         the route's by a quarter radius. None while it follows the route."""
         if self._alts is None or self._alts_path is not self.path:
             self._alts, self._alts_path = self._joint_alternatives(), self.path
-        for s_j, r_j, c, alts in self._alts:
-            if not (s_j - r_j <= s <= s_j + 6.0 * r_j + 10.0):
-                continue
+            sj = np.array([x[0] for x in self._alts], float)
+            rj = np.array([x[1] for x in self._alts], float)
+            self._alts_window = (sj - rj, sj + 6.0 * rj + 10.0)   # the stretch of the route past each joint
+        lo, hi = self._alts_window
+        for k in np.flatnonzero((lo <= s) & (s <= hi)):
+            s_j, r_j, c, alts = self._alts[k]
             dc = T - c
             if dc @ dc < (1.5 * r_j) ** 2:
                 return None
