@@ -62,6 +62,10 @@ spring keeps the steady penetration at ``force / k`` (1 um for 0.1 N at the defa
 The forces of all candidate points are solved together as the non-negative quadratic programme
 the implicit springs define (an active set with a KKT check), so pushing points never pull.
 Coulomb friction is capped so that it never reverses the sliding velocity within a step.
+The whole solve is one compiled Warp kernel on the CPU (``_harness_kernels.penalty_kernel``:
+the Jacobian rows from MuJoCo's ``cdof``, ``M_hat = U U^T`` densely from MuJoCo's own factor);
+:meth:`CollisionMonitor._penalty_numpy` is the same solve in NumPy and MuJoCo's sparse solves,
+the reference of the tests and the fallback.
 
 Which points enter the solve: those touching or pushed in the last step, and every point that can
 reach the wall within this step, judged from its velocity at the end of the step without the wall
