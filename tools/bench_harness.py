@@ -202,6 +202,14 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default="query,native,bare,cathsim",
                     help="comma list of the cases to run (default all: query,native,bare,cathsim)")
     args = ap.parse_args(argv)
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    known = ("query", "native", "bare", "cathsim")
+    if not cases or any(c not in known for c in cases):
+        print(f"bench_harness: --cases {args.cases!r}: expected a comma list of {', '.join(known)}", file=sys.stderr)
+        return 2
+    if args.timestep is not None and not (args.timestep > 0 and math.isfinite(args.timestep)):
+        print(f"bench_harness: --timestep {args.timestep!r}: expected a positive number of seconds", file=sys.stderr)
+        return 2
     if args.batch_dir:
         os.environ.setdefault("MUJOCO_GL", "egl")
         out = []
@@ -237,19 +245,11 @@ def main(argv=None) -> int:
     if args.timestep is not None:
         from vascsim.scenario import lean_model
 
-        if not (args.timestep > 0 and math.isfinite(args.timestep)):
-            print(f"bench_harness: --timestep {args.timestep!r}: expected a positive number of seconds", file=sys.stderr)
-            return 2
         if scene.lean is None:
             scene.lean = lean_model(scene) or False
         for m in (scene.model, scene.lean, ours, cath):
             if m is not False:
                 m.opt.timestep = args.timestep
-    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
-    known = ("query", "native", "bare", "cathsim")
-    if not cases or any(c not in known for c in cases):
-        print(f"bench_harness: --cases {args.cases!r}: expected a comma list of {', '.join(known)}", file=sys.stderr)
-        return 2
     if "cathsim" not in cases:
         cases.append("cathsim")          # every figure is next to the peer of the same run
     run = {"query": lambda: harness_case(scene, "query", args.steps, args.speed_m_s),
