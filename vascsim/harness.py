@@ -398,7 +398,7 @@ class CollisionMonitor:
             raise InputError(f"margin_mm={margin_mm!r}: expected a finite length in mm")
         self.model, self.data, self.query = model, data, query
         self.geometry = geometry
-        self.penalty = penalty
+        self._penalty_params = penalty
         self.margin_mm = float(margin_mm)
         self.chain = WireChain(model, prefix=prefix, samples_per_segment=samples_per_segment)
         self.n_points = self.chain.n_points
@@ -509,6 +509,12 @@ class CollisionMonitor:
         self._kern = None           # _MonitorKernels, bound on the first step (after MonitorBatch sets _lo)
         self.mode = None
         self.set_mode(mode)
+
+    @property
+    def penalty(self) -> PenaltyParams:
+        """The query mode's response parameters, fixed for the monitor's life (its Warp launches are
+        recorded with them): a monitor with other parameters is a new ``CollisionMonitor``."""
+        return self._penalty_params
 
     # ------------------------------------------------------------------ mode
     def set_mode(self, mode: str) -> None:
