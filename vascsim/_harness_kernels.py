@@ -212,7 +212,10 @@ def classify_kernel(
 # docstring has the equations): a few candidates, a few hundred dofs, so the work is a handful of
 # small dense solves and what the single kernel saves is the Python around them. M_hat = U U^T,
 # U upper triangular in MuJoCo's dof order (parents first): a point's Jacobian row is zero past the
-# last dof that moves it (``top``), and so is its solve with U.
+# last dof that moves it (``top``), and so is its solve with U. For a chain (the wire alone: every
+# point is moved by the dofs 0..top, ``prefix``) point velocities and generalised forces are prefix /
+# suffix sums over the dofs; otherwise they go dof by dof through the masks. What is left is the
+# per-candidate solve with U (top^2 / 2 multiply-adds), the bulk of the time with many candidates.
 
 
 @wp.func
