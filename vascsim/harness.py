@@ -599,16 +599,17 @@ class CollisionMonitor:
         import mujoco
 
         m, s = self.model, self._scratch
-        if self._ld_index is None:
-            rows = np.repeat(np.arange(m.nv), m.M_rownnz)
-            cols = np.asarray(m.M_colind, np.int64)
-            self._ld_index = (rows, cols, rows != cols, rows == cols)
-        rows, cols, off, diag = self._ld_index
-        sd = np.sqrt(1.0 / s.qLDiagInv)
-        ld = s.qLD
+        full = None
         if self._ld_ok is not False:
-            self._Ut[rows[off], cols[off]] = ld[off] * sd[rows[off]]
-            self._Ut[rows[diag], rows[diag]] = sd[rows[diag]]
+            if self._ld_index is None:          # the off-diagonal entries of qLD: (row, column, slot)
+                rows = np.repeat(np.arange(m.nv), m.M_rownnz)
+                cols = np.asarray(m.M_colind, np.int64)
+                k = np.flatnonzero(rows != cols)
+                self._ld_index = (rows[k], cols[k], k)
+            ro, co, k = self._ld_index
+            sd = np.sqrt(1.0 / s.qLDiagInv)
+            self._Ut[ro, co] = s.qLD[k] * sd[ro]
+            self._Ut.flat[::m.nv + 1] = sd
             self._U[:] = self._Ut.T
             if self._ld_ok is None:
                 full = np.zeros((m.nv, m.nv))
@@ -616,8 +617,9 @@ class CollisionMonitor:
                 self._ld_ok = bool(np.allclose(self._U @ self._Ut, full, rtol=1e-9, atol=1e-12 * np.abs(full).max()))
             if self._ld_ok:
                 return
-        full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, s, full)
+        if full is None:
+            full = np.zeros((m.nv, m.nv))
+            mujoco.mj_fullM(m, s, full)
         rev = np.ascontiguousarray(full[::-1, ::-1])
         mujoco.mju_cholFactor(rev, 1e-300)
         self._U[:] = np.tril(rev)[::-1, ::-1]
@@ -878,7 +880,7 @@ class CollisionMonitor:
         version where the kernel's active set did not settle."""
         kern = self._kern
         a = len(idx)
-        if kern is None or a > self.n_points:
+        if kern is None:                    # (before the first step binds the kernels)
             return self._penalty_numpy(idx, n, p_m, free)
         kern.pen_n[0] = a
         kern.pen_cand[:a] = idx

@@ -81,6 +81,11 @@ class VesselPath:
     target: np.ndarray
     target_label: str = ""
 
+    def __post_init__(self):
+        # the chords, once per path (the drive projects the tip on it every step)
+        self._ab = np.diff(self.points, axis=0)
+        self._l2 = np.einsum("ij,ij->i", self._ab, self._ab)
+
     @property
     def length_mm(self) -> float:
         return float(self.s[-1])
@@ -106,13 +111,8 @@ class VesselPath:
         i1 = min(len(S) - 1, int(S.searchsorted(hi, side="left")) + 1)
         if i1 <= i0:
             i0, i1 = max(0, i1 - 1), min(len(S) - 1, i0 + 1)
-        segs = self.__dict__.get("_segments")
-        if segs is None or segs[0] is not self.points:     # the chords, once per path (the drive projects every step)
-            ab_all = np.diff(self.points, axis=0)
-            l2_all = np.einsum("ij,ij->i", ab_all, ab_all)
-            segs = self.__dict__["_segments"] = (self.points, ab_all, l2_all, np.where(l2_all > 0, l2_all, 1.0))
-        a, ab, l2, l2s = self.points[i0:i1], segs[1][i0:i1], segs[2][i0:i1], segs[3][i0:i1]
-        t = np.einsum("ij,ij->i", np.asarray(p, float) - a, ab) / l2s
+        a, ab, l2 = self.points[i0:i1], self._ab[i0:i1], self._l2[i0:i1]
+        t = np.einsum("ij,ij->i", np.asarray(p, float) - a, ab) / np.where(l2 > 0, l2, 1.0)
         np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
         c = a + t[:, None] * ab - p
         d2 = np.einsum("ij,ij->i", c, c)
