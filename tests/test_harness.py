@@ -427,11 +427,14 @@ def test_compiled_penalty_solve_matches_the_numpy_one(yscene, monkeypatch):
         scale = max(float(np.abs(F_ref).max()), 1e-9)
         np.testing.assert_allclose(F, F_ref, rtol=0, atol=1e-9 * scale)
         np.testing.assert_allclose(q, self._qmine, rtol=0, atol=1e-9 * max(float(np.abs(self._qmine).max()), 1e-12))
-        # the dense factor the kernel uses is M_hat
-        if seen["calls"] == 0:
+        # the factor the kernel solves with is M_hat's: the chain's generators (the wire alone) or
+        # the dense U (the general path)
+        if seen["calls"] % 50 == 0:
             full = np.zeros((self.model.nv, self.model.nv))
             mujoco.mj_fullM(self.model, self._scratch, full)
-            np.testing.assert_allclose(self._U @ self._Ut, full, rtol=0, atol=1e-12 * np.abs(full).max())
+            U = self._chain_U() if self._chain_on[0] else self._U
+            assert bool(self._chain_on[0]) == self._dof_prefix
+            np.testing.assert_allclose(U @ U.T, full, rtol=0, atol=1e-12 * np.abs(full).max())
         seen["calls"] += 1
         seen["multi"] += len(idx) >= 3
         fn = (F_ref * n).sum(axis=1)

@@ -214,8 +214,86 @@ def classify_kernel(
 # U upper triangular in MuJoCo's dof order (parents first): a point's Jacobian row is zero past the
 # last dof that moves it (``top``), and so is its solve with U. For a chain (the wire alone: every
 # point is moved by the dofs 0..top, ``prefix``) point velocities and generalised forces are prefix /
-# suffix sums over the dofs; otherwise they go dof by dof through the masks. What is left is the
-# per-candidate solve with U (top^2 / 2 multiply-adds), the bulk of the time with many candidates.
+# suffix sums over the dofs; otherwise they go dof by dof through the masks.
+#
+# The chain's factor is semiseparable. With the composite inertias ``Ic`` of MuJoCo's ``crb`` and
+# the motion axes ``S = cdof`` (com-based), ``M[k, j] = (Ic_k S_k) . S_j`` for ``j < k``. MuJoCo's
+# factorisation ``M_hat = L^T D L`` (from the tip) then has ``L[k, j] = alpha_k . S_j`` with 6-vectors
+#     a_k = Ic_k S_k - W_k S_k,  alpha_k = a_k / D_k,  W_(k-1) = W_k + a_k a_k^T / D_k   (W_(nv-1) = 0)
+# (the articulated-body recursion), so a solve with ``U = L^T D^1/2`` carries one 6-vector from row to
+# row: 18 multiply-adds a row instead of a dot product over the row (``chain_factor_kernel`` makes
+# alpha once per calibration; the monitor checks it once against MuJoCo's own factor).
+
+
+@wp.func
+def _inert_mul(crb: wp.array2d(dtype=wp.float64), b: int, s: wp.spatial_vectord) -> wp.spatial_vectord:
+    # the body's com-based spatial inertia (MuJoCo's 10-number layout: the rotational inertia's
+    # xx yy zz xy xz yz, mass * com offset, mass) times the motion s = (angular; linear)
+    w = wp.vec3d(s[0], s[1], s[2])
+    v = wp.vec3d(s[3], s[4], s[5])
+    mc = wp.vec3d(crb[b, 6], crb[b, 7], crb[b, 8])
+    ang = wp.vec3d(crb[b, 0] * w[0] + crb[b, 3] * w[1] + crb[b, 4] * w[2],
+                   crb[b, 3] * w[0] + crb[b, 1] * w[1] + crb[b, 5] * w[2],
+                   crb[b, 4] * w[0] + crb[b, 5] * w[1] + crb[b, 2] * w[2]) + wp.cross(mc, v)
+    lin = crb[b, 9] * v - wp.cross(mc, w)
+    return wp.spatial_vectord(ang[0], ang[1], ang[2], lin[0], lin[1], lin[2])
+
+
+@wp.kernel
+def chain_factor_kernel(
+    # In: the calibration's composite inertias (data.crb), motion axes (data.cdof), each dof's body,
+    # MuJoCo's 1 / D of the same factorisation (data.qLDiagInv); zero-copy views of the scratch MjData
+    crb: wp.array2d(dtype=wp.float64),
+    cdof: wp.array2d(dtype=wp.float64),
+    dof_body: wp.array(dtype=wp.int32),
+    ld_inv: wp.array(dtype=wp.float64),
+    nv: int,
+    # Out: the generators of L (L[k, j] = alpha[k] . S[j], j < k), S, D^1/2
+    alpha: wp.array(dtype=wp.spatial_vectord),
+    S: wp.array(dtype=wp.spatial_vectord),
+    sd: wp.array(dtype=wp.float64),
+):
+    W = wp.spatial_matrixd()
+    for kk in range(nv):
+        k = nv - 1 - kk
+        s = wp.spatial_vectord(cdof[k, 0], cdof[k, 1], cdof[k, 2], cdof[k, 3], cdof[k, 4], cdof[k, 5])
+        a = _inert_mul(crb, dof_body[k], s) - W * s
+        dk = wp.float64(1.0) / ld_inv[k]
+        alpha[k] = a / dk
+        S[k] = s
+        sd[k] = wp.sqrt(dk)
+        W = W + wp.outer(a, a) / dk
+
+
+@wp.func
+def _half_chain(alpha: wp.array(dtype=wp.spatial_vectord), S: wp.array(dtype=wp.spatial_vectord),
+                sd: wp.array(dtype=wp.float64), y: wp.array2d(dtype=wp.float64), row: int, top: int,
+                x: wp.array2d(dtype=wp.float64)):
+    # x[row, :top+1] = U^-1 y[row, :top+1] for the chain's U = L^T D^1/2: z_i = y_i - S_i . sum_(k>i) alpha_k z_k
+    A = wp.spatial_vectord()
+    for ii in range(top + 1):
+        i = top - ii
+        zi = y[row, i] - wp.dot(S[i], A)
+        A = A + zi * alpha[i]
+        x[row, i] = zi / sd[i]
+
+
+@wp.func
+def _solve_m_chain(alpha: wp.array(dtype=wp.spatial_vectord), S: wp.array(dtype=wp.spatial_vectord),
+                   sd: wp.array(dtype=wp.float64), y: wp.array(dtype=wp.float64), nv: int,
+                   x: wp.array(dtype=wp.float64)):
+    # x = M_hat^-1 y: t = U^-1 y as in _half_chain, then U^T x = t: x_k = t_k / sd_k - alpha_k . sum_(j<k) S_j x_j
+    A = wp.spatial_vectord()
+    for ii in range(nv):
+        i = nv - 1 - ii
+        zi = y[i] - wp.dot(S[i], A)
+        A = A + zi * alpha[i]
+        x[i] = zi / sd[i]
+    B = wp.spatial_vectord()
+    for k in range(nv):
+        xk = x[k] / sd[k] - wp.dot(alpha[k], B)
+        B = B + xk * S[k]
+        x[k] = xk
 
 
 @wp.func
@@ -260,6 +338,17 @@ def _solve_m(U: wp.array2d(dtype=wp.float64), Ut: wp.array2d(dtype=wp.float64), 
     for i in range(nv):
         xw[0, i] = (z[0, i] - _dot_rr(Ut, i, xw, 0, 0, i)) / U[i, i]
         x[i] = xw[0, i]
+
+
+@wp.func
+def _solve_any(semi: int, U: wp.array2d(dtype=wp.float64), Ut: wp.array2d(dtype=wp.float64),
+               alpha: wp.array(dtype=wp.spatial_vectord), S: wp.array(dtype=wp.spatial_vectord),
+               sd: wp.array(dtype=wp.float64), y: wp.array(dtype=wp.float64), nv: int,
+               z: wp.array2d(dtype=wp.float64), xw: wp.array2d(dtype=wp.float64), x: wp.array(dtype=wp.float64)):
+    if semi != 0:
+        _solve_m_chain(alpha, S, sd, y, nv, x)
+    else:
+        _solve_m(U, Ut, y, nv, z, xw, x)
 
 
 @wp.func
@@ -427,6 +516,11 @@ def penalty_kernel(
     # In: M_hat = U U^T (refreshed at each calibration), this step's free joint velocities
     U: wp.array2d(dtype=wp.float64),
     Ut: wp.array2d(dtype=wp.float64),
+    # or, for a chain whose factor passed the monitor's check (chain[0] = 1), its generators
+    chain: wp.array(dtype=wp.int32),
+    alpha: wp.array(dtype=wp.spatial_vectord),
+    Sc: wp.array(dtype=wp.spatial_vectord),
+    sd: wp.array(dtype=wp.float64),
     vfree: wp.array(dtype=wp.float64),
     nv: int,
     h: wp.float64,
@@ -466,6 +560,7 @@ def penalty_kernel(
     status: wp.array(dtype=wp.int32),
 ):
     na = n_cand[0]
+    semi = chain[0]
     status[0] = 0
     zero = wp.float64(0.0)
     if prefix != 0:
@@ -483,7 +578,10 @@ def penalty_kernel(
             JN[i, v] = mask[p, v] * (n[0] * cdof[v, 3] + n[1] * cdof[v, 4] + n[2] * cdof[v, 5]
                                      + rn[0] * cdof[v, 0] + rn[1] * cdof[v, 1] + rn[2] * cdof[v, 2])
         V[i] = _vel(prefix, cdof, mask, p, tp, vfree, PW, PL, r)
-        _solve_u(U, JN, i, tp, Y)
+        if semi != 0:
+            _half_chain(alpha, Sc, sd, JN, i, tp, Y)
+        else:
+            _solve_u(U, JN, i, tp, Y)
     # G = Y Y^T (rows of Y past top are zero); S = h G + diag(1 / w)
     bmax = wp.float64(1.0)
     for i in range(na):
@@ -514,7 +612,7 @@ def penalty_kernel(
         for i in range(na):
             Fn[i] = -h * f[i] * cn[i]
         _jt_any(prefix, cdof, mask, cand, top, R, Fn, na, nv, SF, ST, tv)
-        _solve_m(U, Ut, tv, nv, tz, tx, dv)
+        _solve_any(semi, U, Ut, alpha, Sc, sd, tv, nv, tz, tx, dv)
         if prefix != 0:
             _prefix_sums(cdof, dv, nv, PW, PL)
         for i in range(na):
@@ -528,7 +626,7 @@ def penalty_kernel(
         if normal_pass != 0:
             # the normal forces again, with the friction's effect on the normal speeds
             _jt_any(prefix, cdof, mask, cand, top, R, F, na, nv, SF, ST, tv)
-            _solve_m(U, Ut, tv, nv, tz, tx, dv)
+            _solve_any(semi, U, Ut, alpha, Sc, sd, tv, nv, tz, tx, dv)
             if prefix != 0:
                 _prefix_sums(cdof, dv, nv, PW, PL)
             bmax2 = wp.float64(1.0)

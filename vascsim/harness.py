@@ -448,6 +448,12 @@ class CollisionMonitor:
         self._U = np.zeros((model.nv, model.nv))    # M_hat = U U^T, U upper (dense; calibrate)
         self._Ut = np.zeros((model.nv, model.nv))   # U^T (rows of it are U's columns)
         self._ld_index, self._ld_ok = None, None
+        # or, for a chain, the generators of its semiseparable factor (calibrate; _harness_kernels)
+        self._chain_alpha = np.zeros((model.nv, 6))
+        self._chain_S = np.zeros((model.nv, 6))
+        self._chain_sd = np.zeros(model.nv)
+        self._chain_on = np.zeros(1, np.int32)       # 1: the penalty kernel solves with them
+        self._chain_ok, self._cmd_chain = None, None
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
         self._since_cal = 0
 
@@ -588,7 +594,51 @@ class CollisionMonitor:
         self._sat_cal = sat
         self._q_cal = self.data.qpos[self._bend_qadr].copy()
         self._sqrt_inv_d = np.sqrt(s.qLDiagInv).copy()   # for mj_solveM2 (half solves)
+        self._kernel_factor()
+
+    def _kernel_factor(self) -> None:
+        """The factor of ``M_hat`` the penalty kernel solves with: for a chain, the generators of its
+        semiseparable factor (``_harness_kernels.chain_factor_kernel``, 18 multiply-adds a row of a
+        solve), checked once against :meth:`_dense_factor`; else (or if the check fails) the dense ``U``."""
+        if self._dof_prefix and self._chain_ok is not False:
+            if self._cmd_chain is None:
+                self._cmd_chain = self._chain_command()
+            self._cmd_chain()
+            if self._chain_ok is None:
+                self._dense_factor()
+                U = self._chain_U()
+                self._chain_ok = bool(np.all(np.isfinite(U))
+                                      and np.allclose(U, self._U, rtol=0, atol=1e-9 * np.abs(self._U).max()))
+            if self._chain_ok:
+                self._chain_on[0] = 1
+                return
+        self._chain_on[0] = 0
         self._dense_factor()
+
+    def _chain_U(self) -> np.ndarray:
+        """The dense ``U`` of the chain's generators: ``U[i, j] = (S_i . alpha_j) D_j^1/2`` for ``i < j``."""
+        U = np.triu(self._chain_S @ self._chain_alpha.T, 1)
+        U.flat[::self.model.nv + 1] = 1.0
+        return U * self._chain_sd[None, :]
+
+    def _chain_command(self):
+        """The recorded launch of ``chain_factor_kernel`` over the scratch data's ``crb``, ``cdof``
+        and ``qLDiagInv`` (zero-copy: MjData's buffers never move)."""
+        from . import _harness_kernels as K
+        from .query import _wp
+
+        wp = _wp()
+        m, s, cpu = self.model, self._scratch, "cpu"
+        ins = [wp.array(s.crb, dtype=wp.float64, device=cpu, copy=False),
+               wp.array(s.cdof, dtype=wp.float64, device=cpu, copy=False),
+               wp.array(np.asarray(m.dof_bodyid, np.int32), dtype=wp.int32, device=cpu),
+               wp.array(s.qLDiagInv, dtype=wp.float64, device=cpu, copy=False)]
+        outs = [wp.array(self._chain_alpha, dtype=wp.spatial_vectord, device=cpu, copy=False),
+                wp.array(self._chain_S, dtype=wp.spatial_vectord, device=cpu, copy=False),
+                wp.array(self._chain_sd, dtype=wp.float64, device=cpu, copy=False)]
+        self._chain_keep = ins + outs
+        return _Replay(wp.launch(K.chain_factor_kernel, dim=1, inputs=[*ins, int(m.nv)], outputs=outs,
+                                 device=cpu, record_cmd=True))
 
     def _dense_factor(self) -> None:
         """``M_hat = U U^T`` densely for the penalty kernel, ``U`` upper triangular in the dof order,
@@ -1446,11 +1496,15 @@ class _MonitorKernels:
         scratch = [z((n, nv)), z((n, nv)), z((n, n)), z((n, n)), z(n, wp.vec3d), z(n, wp.vec3d), z(n, wp.int32),
                    z(n), z(n), z(n), z(n), z(n), z(n, wp.int32), z(n, wp.int32), z(nv), z((1, nv)), z((1, nv)), z(nv),
                    z(nv, wp.vec3d), z(nv, wp.vec3d), z(nv, wp.vec3d), z(nv, wp.vec3d), z(n, wp.vec3d)]
-        self._keep += [pen_in, pen_out, cdof, mask, ptop, U, Ut, scratch]
+        chain = [wp.array(mon._chain_on, dtype=wp.int32, device=cpu, copy=False),
+                 wp.array(mon._chain_alpha, dtype=wp.spatial_vectord, device=cpu, copy=False),
+                 wp.array(mon._chain_S, dtype=wp.spatial_vectord, device=cpu, copy=False),
+                 wp.array(mon._chain_sd, dtype=wp.float64, device=cpu, copy=False)]
+        self._keep += [pen_in, pen_out, cdof, mask, ptop, U, Ut, chain, scratch]
         self.cmd_penalty = _Replay(wp.launch(
             K.penalty_kernel, dim=1, device=cpu, record_cmd=True,
             inputs=[pen_in["n"], pen_in["cand"], pen_in["normal"], pen_in["p"], pen_in["start"], self._pos, com,
-                    proot, cdof, mask, ptop, int(mon._dof_prefix), U, Ut, pen_in["vfree"], nv, wp.float64(mon.h),
+                    proot, cdof, mask, ptop, int(mon._dof_prefix), U, Ut, *chain, pen_in["vfree"], nv, wp.float64(mon.h),
                     wp.float64(pp.stiffness_n_per_m), wp.float64(pp.damping_ratio), wp.float64(pp.friction),
                     1 if pp.friction_normal_pass else 0, wp.float64(1e-12), *scratch],
             outputs=[pen_out["F"], pen_out["qmine"], pen_out["status"]]))
