@@ -1589,7 +1589,13 @@ class ContactLog:
     ``step_contacts``, ``step_native_contacts``, ``step_max_penetration_mm``,
     ``step_min_clearance_mm``, ``step_max_excursion_mm``, ``step_record_offset`` (first record of
     each step; records of step ``i`` are ``step_record_offset[i]:step_record_offset[i + 1]``).
+
+    The steps are selected in chunks of :attr:`CHUNK` (one array operation per field and chunk,
+    not per step): the log keeps the records it was given until then, so their arrays must not be
+    changed after :meth:`add` (the monitor's never are: each step's arrays are new).
     """
+
+    CHUNK = 64
 
     def __init__(self):
         self._rec = {f: [] for f in RECORD_FIELDS}
@@ -1597,38 +1603,71 @@ class ContactLog:
         self._series = {k: [] for k in ("step_time_s", "step_tip_mm", "step_contacts", "step_native_contacts",
                                         "step_max_penetration_mm", "step_min_clearance_mm", "step_max_excursion_mm",
                                         "step_record_offset")}
+        self._pending = []
         self._n = 0
 
     def add(self, wc: WallContacts) -> None:
-        walled = wc.region <= REGION_SHEATH
-        sel = np.flatnonzero(walled & ((wc.clearance_mm < wc.margin_mm) | (wc.native_count > 0)))   # wc.touching
-        k = len(sel)
+        self._pending.append(wc)
+        if len(self._pending) >= self.CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        P, self._pending = self._pending, []
+        i = 0
+        while i < len(P):           # runs of records with the same number of points (one wire: all)
+            j = i + 1
+            while j < len(P) and len(P[j]) == len(P[i]):
+                j += 1
+            self._select(P[i:j])
+            i = j
+
+    def _select(self, P) -> None:
+        k, p = len(P), len(P[0])
         s = self._series
-        s["step_record_offset"].append(self._n)
-        s["step_time_s"].append(wc.time_s)
-        s["step_tip_mm"].append(wc.position_mm[-1].copy())
-        s["step_contacts"].append(k)
-        s["step_native_contacts"].append(int(wc.native_count.sum()))
-        s["step_max_penetration_mm"].append(float(wc.penetration_mm.max()) if len(wc) else 0.0)
-        if walled.any():
+
+        def rows(f):        # (k, p, ...) of field f (a third of the time of stacking the arrays)
+            v = [getattr(w, f) for w in P]
+            return np.concatenate(v).reshape(k, *v[0].shape)
+
+        walled = rows("region") <= REGION_SHEATH                                        # (k, p)
+        clear = rows("clearance_mm")
+        ncount = rows("native_count")
+        margin = np.array([w.margin_mm for w in P], np.float64)[:, None]
+        touch = walled & ((clear < margin) | (ncount > 0))                              # wc.touching
+        counts = touch.sum(axis=1).astype(np.int64)
+        s["step_record_offset"].append(self._n + np.cumsum(counts) - counts)
+        times = np.array([w.time_s for w in P], np.float64)
+        s["step_time_s"].append(times)
+        s["step_tip_mm"].append(np.array([w.position_mm[-1] for w in P], np.float64).reshape(k, 3))
+        s["step_contacts"].append(counts)
+        s["step_native_contacts"].append(ncount.sum(axis=1).astype(np.int64))
+        if p:
+            s["step_max_penetration_mm"].append(rows("penetration_mm").max(axis=1))
             # (fmin / fmax skip NaN like nanmin / nanmax, at a fraction of their overhead)
-            s["step_min_clearance_mm"].append(float(np.fmin.reduce(wc.clearance_mm[walled])))
-            s["step_max_excursion_mm"].append(float(np.fmax.reduce(wc.distance_mm[walled])))
+            s["step_min_clearance_mm"].append(np.fmin.reduce(np.where(walled, clear, np.nan), axis=1))
+            dist = rows("distance_mm")
+            ex = np.fmax.reduce(np.where(walled, dist, np.nan), axis=1)
+            ex[~walled.any(axis=1)] = -np.inf
+            s["step_max_excursion_mm"].append(ex)
         else:
-            s["step_min_clearance_mm"].append(np.nan)
-            s["step_max_excursion_mm"].append(-np.inf)
-        if k:
+            s["step_max_penetration_mm"].append(np.zeros(k))
+            s["step_min_clearance_mm"].append(np.full(k, np.nan))
+            s["step_max_excursion_mm"].append(np.full(k, -np.inf))
+        total = int(counts.sum())
+        if total:
             for f in RECORD_FIELDS:
-                self._rec[f].append(getattr(wc, f)[sel])
-            self._rec_step.append(np.full(k, wc.step, np.int64))
-            self._rec_time.append(np.full(k, wc.time_s))
-        self._n += k
+                self._rec[f].append((clear if f == "clearance_mm" else rows(f))[touch])
+            self._rec_step.append(np.repeat(np.array([w.step for w in P], np.int64), counts))
+            self._rec_time.append(np.repeat(times, counts))
+        self._n += total
 
     @property
     def records(self) -> int:
+        self._flush()
         return self._n
 
     def arrays(self) -> dict:
+        self._flush()
         out = {}
         shapes = {"position_mm": (0, 3), "normal": (0, 3), "native_force_n": (0, 3), "applied_force_n": (0, 3)}
         dtypes = {"point": np.int64, "branch": np.int64, "segment": np.int64, "status": np.int32, "region": np.int8,
@@ -1640,17 +1679,18 @@ class ContactLog:
         out["time_s"] = np.concatenate(self._rec_time) if self._rec_time else np.zeros(0)
         for k, v in self._series.items():
             if k == "step_tip_mm":
-                out[k] = np.asarray(v, np.float64).reshape(-1, 3)
+                out[k] = np.concatenate(v).reshape(-1, 3) if v else np.zeros((0, 3))
             elif k in ("step_contacts", "step_native_contacts", "step_record_offset"):
-                out[k] = np.asarray(v, np.int64)
+                out[k] = np.concatenate(v).astype(np.int64) if v else np.zeros(0, np.int64)
             else:
-                out[k] = np.asarray(v, np.float64)
+                out[k] = np.concatenate(v).astype(np.float64) if v else np.zeros(0)
         out["step_record_offset"] = np.append(out["step_record_offset"], self._n)
         return out
 
     def penetration_stats(self, region: int | None = REGION_VESSEL) -> tuple[float, float]:
         """(max, 95th percentile) of the penetration over the contact records of ``region``
         (``REGION_VESSEL`` by default: the vessel wall, not the sheath; None: all), mm; 0 if none."""
+        self._flush()
         if not self._rec["penetration_mm"]:
             return 0.0, 0.0
         p = np.concatenate(self._rec["penetration_mm"])

@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -82,9 +83,15 @@ class VesselPath:
     target_label: str = ""
 
     def __post_init__(self):
-        # the chords, once per path (the drive projects the tip on it every step)
+        # the chords, once per path (the drive projects the tip on it every step), and the arc lengths,
+        # radii and points as Python floats (the drive's per-step lookups; NumPy's call overhead is
+        # more than their arithmetic)
         self._ab = np.diff(self.points, axis=0)
         self._l2 = np.einsum("ij,ij->i", self._ab, self._ab)
+        self._l2_div = np.where(self._l2 > 0, self._l2, 1.0)
+        self._s_list = [float(x) for x in self.s]
+        self._r_list = [float(x) for x in self.radius]
+        self._p_list = [tuple(float(c) for c in q) for q in self.points]
 
     @property
     def length_mm(self) -> float:
@@ -92,17 +99,35 @@ class VesselPath:
 
     def at(self, s: float) -> np.ndarray:
         """The point at arc length ``s`` (clamped to the path)."""
-        S = self.s
-        s = min(max(float(s), 0.0), float(S[-1]))
-        i = min(max(int(S.searchsorted(s, side="right")) - 1, 0), len(S) - 2)
-        s0, s1 = float(S[i]), float(S[i + 1])
+        return np.array(self.at_xyz(s))
+
+    def at_xyz(self, s: float) -> tuple:
+        """:meth:`at` as a tuple of three floats."""
+        S = self._s_list
+        s = min(max(float(s), 0.0), S[-1])
+        i = min(max(bisect.bisect_right(S, s) - 1, 0), len(S) - 2)
+        s0, s1 = S[i], S[i + 1]
         ds = s1 - s0
         t = 0.0 if ds <= 0 else (s - s0) / ds
-        P = self.points
-        return (1 - t) * P[i] + t * P[i + 1]
+        u = 1 - t
+        a, b = self._p_list[i], self._p_list[i + 1]
+        return (u * a[0] + t * b[0], u * a[1] + t * b[1], u * a[2] + t * b[2])
 
     def radius_at(self, s: float) -> float:
-        return float(np.interp(s, self.s, self.radius))
+        """The lumen radius at arc length ``s``: linear between the vertices, clamped at the ends
+        (``np.interp``'s rule, in floats)."""
+        S, R = self._s_list, self._r_list
+        x = float(s)
+        if x > S[-1]:
+            return R[-1]
+        if x < S[0]:
+            return R[0]
+        j = bisect.bisect_right(S, x) - 1
+        if j >= len(S) - 1:
+            return R[-1]
+        if S[j] == x:
+            return R[j]
+        return (R[j + 1] - R[j]) / (S[j + 1] - S[j]) * (x - S[j]) + R[j]
 
     def project(self, p, *, lo: float = -np.inf, hi: float = np.inf) -> tuple[float, float]:
         """``(s, distance)`` of the nearest path point to ``p`` with ``lo <= s <= hi``."""
@@ -112,7 +137,7 @@ class VesselPath:
         if i1 <= i0:
             i0, i1 = max(0, i1 - 1), min(len(S) - 1, i0 + 1)
         a, ab, l2 = self.points[i0:i1], self._ab[i0:i1], self._l2[i0:i1]
-        t = np.einsum("ij,ij->i", np.asarray(p, float) - a, ab) / np.where(l2 > 0, l2, 1.0)
+        t = np.einsum("ij,ij->i", np.asarray(p, float) - a, ab) / self._l2_div[i0:i1]
         np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
         c = a + t[:, None] * ab - p
         d2 = np.einsum("ij,ij->i", c, c)
@@ -761,17 +786,19 @@ class Driver:
 
     def _tip_geometry(self, data, ax):
         """Tip point ``T`` (mm, as last observed) and the unit direction the shaped tip bends toward, seen across the
-        direction ``ax``: from the shaft body's own frame (the tip's rest bend turns about that
-        frame's x axis toward its -y; the hinge chain has no twist, so the frame carries the
-        wire's roll), projected off ``ax``."""
+        direction ``ax`` (three floats, unit): from the shaft body's own frame (the tip's rest bend
+        turns about that frame's x axis toward its -y; the hinge chain has no twist, so the frame
+        carries the wire's roll), projected off ``ax``; the direction as three floats."""
         ch = self.chain
         T = self._tip_last
         k0 = max(1, ch.n - self.n_tip)                 # first capsule of the shaped tip
-        R = data.xmat[ch.bodies[k0 - 1]].reshape(3, 3)
-        b = -self._bend_sign * R[:, 1]
-        b = b - (b @ ax) * ax
-        nb = math.sqrt(float(b @ b))
-        return T, (b / nb if nb > 1e-9 else b)
+        R = data.xmat[ch.bodies[k0 - 1]].tolist()      # row-major 3 x 3: the y axis is R[1], R[4], R[7]
+        g = -self._bend_sign
+        bx, by, bz = g * R[1], g * R[4], g * R[7]
+        c = bx * ax[0] + by * ax[1] + bz * ax[2]
+        bx, by, bz = bx - c * ax[0], by - c * ax[1], bz - c * ax[2]
+        nb = math.sqrt(bx * bx + by * by + bz * bz)
+        return T, ((bx / nb, by / nb, bz / nb) if nb > 1e-9 else (bx, by, bz))
 
     def _ctrl_max(self, m):
         """The push and spin control limits (read at the first control: the drive never changes them)."""
@@ -805,19 +832,23 @@ class Driver:
             nxt = [js for js, _, steer in self.path.joints if steer and js >= st.s_tip - r_loc]
             s_ref = nxt[0] if nxt and nxt[0] - st.s_tip <= preview else st.s_tip
             near_joint = s_ref != st.s_tip
-            # the turn the route takes there, across the vessel's direction before it
-            here = self.path.at(s_ref)
-            ax = here - self.path.at(s_ref - max(1.0, r_loc))
-            ax = ax / max(math.sqrt(float(ax @ ax)), 1e-12)
-            T, b_perp = self._tip_geometry(d, ax)
-            u = self.path.at(s_ref + look) - here
-            u_perp = u - (u @ ax) * ax
-            nb, nu = math.sqrt(float(b_perp @ b_perp)), math.sqrt(float(u_perp @ u_perp))
-            if nb > 1e-6 and nu > p.steer_min_frac * math.sqrt(float(u @ u)):
-                bx, by, bz = (float(x) for x in b_perp)
-                ux, uy, uz = (float(x) for x in u_perp)
+            # the turn the route takes there, across the vessel's direction before it (in floats:
+            # NumPy's call overhead on 3-vectors is most of this function's time)
+            hx, hy, hz = self.path.at_xyz(s_ref)
+            qx, qy, qz = self.path.at_xyz(s_ref - max(1.0, r_loc))
+            ax = (hx - qx, hy - qy, hz - qz)
+            na = max(math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2]), 1e-12)
+            ax = (ax[0] / na, ax[1] / na, ax[2] / na)
+            T, (bx, by, bz) = self._tip_geometry(d, ax)
+            fx, fy, fz = self.path.at_xyz(s_ref + look)
+            u = (fx - hx, fy - hy, fz - hz)
+            c = u[0] * ax[0] + u[1] * ax[1] + u[2] * ax[2]
+            ux, uy, uz = u[0] - c * ax[0], u[1] - c * ax[1], u[2] - c * ax[2]
+            nb = math.sqrt(bx * bx + by * by + bz * bz)
+            nu = math.sqrt(ux * ux + uy * uy + uz * uz)
+            if nb > 1e-6 and nu > p.steer_min_frac * math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]):
                 cr = (by * uz - bz * uy, bz * ux - bx * uz, bx * uy - by * ux)
-                err = math.atan2(float(ax[0]) * cr[0] + float(ax[1]) * cr[1] + float(ax[2]) * cr[2],
+                err = math.atan2(ax[0] * cr[0] + ax[1] * cr[1] + ax[2] * cr[2],
                                  bx * ux + by * uy + bz * uz)
                 spin = p.spin_gain_per_s * err
             speed = min(p.push_speed_m_s, push_max)
@@ -879,11 +910,11 @@ class Driver:
         the route's by a quarter radius. None while it follows the route."""
         if self._alts is None or self._alts_path is not self.path:
             self._alts, self._alts_path = self._joint_alternatives(), self.path
-            sj = np.array([x[0] for x in self._alts], float)
-            rj = np.array([x[1] for x in self._alts], float)
-            self._alts_window = (sj - rj, sj + 6.0 * rj + 10.0)   # the stretch of the route past each joint
-        lo, hi = self._alts_window
-        for k in np.flatnonzero((lo <= s) & (s <= hi)):
+            # the stretch of the route past each joint
+            self._alts_window = [(float(x[0]) - float(x[1]), float(x[0]) + 6.0 * float(x[1]) + 10.0) for x in self._alts]
+        for k, (lo, hi) in enumerate(self._alts_window):
+            if not lo <= s <= hi:
+                continue
             s_j, r_j, c, alts = self._alts[k]
             dc = T - c
             if dc @ dc < (1.5 * r_j) ** 2:
