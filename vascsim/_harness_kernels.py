@@ -241,12 +241,12 @@ def _inert_mul(crb: wp.array2d(dtype=wp.float64), b: int, s: wp.spatial_vectord)
 
 @wp.kernel
 def chain_factor_kernel(
-    # In: the calibration's composite inertias (data.crb), motion axes (data.cdof), each dof's body,
-    # MuJoCo's 1 / D of the same factorisation (data.qLDiagInv); zero-copy views of the scratch MjData
+    # In: the calibration's composite inertias (data.crb) and motion axes (data.cdof), zero-copy views
+    # of the scratch MjData; each dof's body; the armature of M_hat (the model's plus h D + h^2 K)
     crb: wp.array2d(dtype=wp.float64),
     cdof: wp.array2d(dtype=wp.float64),
     dof_body: wp.array(dtype=wp.int32),
-    ld_inv: wp.array(dtype=wp.float64),
+    arm: wp.array(dtype=wp.float64),
     nv: int,
     # Out: the generators of L (L[k, j] = alpha[k] . S[j], j < k), S, D^1/2
     alpha: wp.array(dtype=wp.spatial_vectord),
@@ -257,12 +257,27 @@ def chain_factor_kernel(
     for kk in range(nv):
         k = nv - 1 - kk
         s = wp.spatial_vectord(cdof[k, 0], cdof[k, 1], cdof[k, 2], cdof[k, 3], cdof[k, 4], cdof[k, 5])
-        a = _inert_mul(crb, dof_body[k], s) - W * s
-        dk = wp.float64(1.0) / ld_inv[k]
+        u = _inert_mul(crb, dof_body[k], s)
+        Ws = W * s
+        dk = wp.dot(s, u) + arm[k] - wp.dot(s, Ws)      # M_hat[k, k] less what the dofs past k took
+        a = u - Ws
         alpha[k] = a / dk
         S[k] = s
         sd[k] = wp.sqrt(dk)
         W = W + wp.outer(a, a) / dk
+
+
+@wp.kernel
+def chain_solve_kernel(
+    alpha: wp.array(dtype=wp.spatial_vectord),
+    S: wp.array(dtype=wp.spatial_vectord),
+    sd: wp.array(dtype=wp.float64),
+    y: wp.array(dtype=wp.float64),
+    nv: int,
+    x: wp.array(dtype=wp.float64),
+):
+    # x = M_hat^-1 y with the chain's factor (CollisionMonitor._solve)
+    _solve_m_chain(alpha, S, sd, y, nv, x)
 
 
 @wp.func

@@ -454,6 +454,8 @@ class CollisionMonitor:
         self._chain_sd = np.zeros(model.nv)
         self._chain_on = np.zeros(1, np.int32)       # 1: the penalty kernel solves with them
         self._chain_ok, self._cmd_chain = None, None
+        self._arm_hat = np.zeros(model.nv)             # M_hat's armature at the last calibration
+        self._factored = False                         # MuJoCo's factor of that M_hat (_mj_factor)
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
         self._since_cal = 0
 
@@ -581,20 +583,30 @@ class CollisionMonitor:
                 if on:      # a clamped servo force does not depend on the speed
                     diag[dof] -= self.h * kv
         arm = m.dof_armature.copy()
+        self._arm_hat[:] = arm + diag
         try:
-            m.dof_armature[:] = arm + diag
+            m.dof_armature[:] = self._arm_hat
             mujoco.mj_kinematics(m, s)
             mujoco.mj_comPos(m, s)
-            mujoco.mj_crb(m, s)
-            mujoco.mj_factorM(m, s)
+            mujoco.mj_crb(m, s)          # (and qM: the armature is M_hat's here)
         finally:
             m.dof_armature[:] = arm
+        self._factored = False
         self._calibrated = True
         self._since_cal = 0
         self._sat_cal = sat
         self._q_cal = self.data.qpos[self._bend_qadr].copy()
-        self._sqrt_inv_d = np.sqrt(s.qLDiagInv).copy()   # for mj_solveM2 (half solves)
         self._kernel_factor()
+
+    def _mj_factor(self) -> None:
+        """MuJoCo's factorisation of the calibration's ``M_hat`` (``qM`` of the scratch data, made by
+        :meth:`calibrate`), made when first needed: a chain's kernels solve with its generators."""
+        import mujoco
+
+        if not self._factored:
+            mujoco.mj_factorM(self.model, self._scratch)
+            self._sqrt_inv_d = np.sqrt(self._scratch.qLDiagInv).copy()   # for mj_solveM2 (half solves)
+            self._factored = True
 
     def _kernel_factor(self) -> None:
         """The factor of ``M_hat`` the penalty kernel solves with: for a chain, the generators of its
@@ -605,6 +617,7 @@ class CollisionMonitor:
                 self._cmd_chain = self._chain_command()
             self._cmd_chain()
             if self._chain_ok is None:
+                self._mj_factor()
                 self._dense_factor()
                 U = self._chain_U()
                 self._chain_ok = bool(np.all(np.isfinite(U))
@@ -613,6 +626,7 @@ class CollisionMonitor:
                 self._chain_on[0] = 1
                 return
         self._chain_on[0] = 0
+        self._mj_factor()
         self._dense_factor()
 
     def _chain_U(self) -> np.ndarray:
@@ -632,11 +646,15 @@ class CollisionMonitor:
         ins = [wp.array(s.crb, dtype=wp.float64, device=cpu, copy=False),
                wp.array(s.cdof, dtype=wp.float64, device=cpu, copy=False),
                wp.array(np.asarray(m.dof_bodyid, np.int32), dtype=wp.int32, device=cpu),
-               wp.array(s.qLDiagInv, dtype=wp.float64, device=cpu, copy=False)]
+               wp.array(self._arm_hat, dtype=wp.float64, device=cpu, copy=False)]
         outs = [wp.array(self._chain_alpha, dtype=wp.spatial_vectord, device=cpu, copy=False),
                 wp.array(self._chain_S, dtype=wp.spatial_vectord, device=cpu, copy=False),
                 wp.array(self._chain_sd, dtype=wp.float64, device=cpu, copy=False)]
-        self._chain_keep = ins + outs
+        yx = [wp.array(self._sv_in[0], dtype=wp.float64, device=cpu, copy=False),
+              wp.array(self._sv_out[0], dtype=wp.float64, device=cpu, copy=False)]
+        self._chain_keep = ins + outs + yx
+        self._cmd_chain_solve = _Replay(wp.launch(K.chain_solve_kernel, dim=1, device=cpu, record_cmd=True,
+                                                  inputs=[*outs, yx[0], int(m.nv)], outputs=[yx[1]]))
         return _Replay(wp.launch(K.chain_factor_kernel, dim=1, inputs=[*ins, int(m.nv)], outputs=outs,
                                  device=cpu, record_cmd=True))
 
@@ -707,10 +725,20 @@ class CollisionMonitor:
         return False
 
     def _solve(self, y: np.ndarray) -> np.ndarray:
-        """``M_hat^-1 y`` for ``y`` of shape ``(nv,)`` or ``(r, nv)``."""
+        """``M_hat^-1 y`` for ``y`` of shape ``(nv,)`` or ``(r, nv)``: with a chain's generators
+        (``chain_solve_kernel``) where the penalty kernel uses them, else MuJoCo's (:meth:`_solve_mj`)."""
+        if y.ndim == 1 and self._chain_on[0]:
+            self._sv_in[0] = y
+            self._cmd_chain_solve()
+            return self._sv_out[0].copy()
+        return self._solve_mj(y)
+
+    def _solve_mj(self, y: np.ndarray) -> np.ndarray:
+        """``M_hat^-1 y`` with MuJoCo's ``mj_solveM`` (the NumPy reference's)."""
         import mujoco
 
-        if y.ndim == 1:       # the hot loop's case: preallocated (1, nv) rows
+        self._mj_factor()
+        if y.ndim == 1:       # preallocated (1, nv) rows
             self._sv_in[0] = y
             mujoco.mj_solveM(self.model, self._scratch, self._sv_out, self._sv_in)
             return self._sv_out[0].copy()
@@ -976,6 +1004,7 @@ class CollisionMonitor:
         jn = mask * (n @ lin_t + _cross(r, n) @ ang_t)                   # (a, nv) normal rows
         # G = jn M_hat^-1 jn^T = Y Y^T with Y = D^-1/2 L^-T jn^T (half solves: half the work of mj_solveM)
         Y = np.empty_like(jn)
+        self._mj_factor()
         mujoco.mj_solveM2(m, self._scratch, Y, jn, self._sqrt_inv_d)
         G = np.empty((a, a))
         mujoco.mju_mulMatMatT(G, Y, Y)
@@ -994,7 +1023,7 @@ class CollisionMonitor:
         f, act = _nonneg_cholsolve(S, rhs0, active=(self._was_active[idx] != 0) | (p_m > 0))
         if pp.friction > 0 and (f > 0).any():
             # velocity change of the normal response: h M_hat^-1 jn^T (-f)
-            Vn = V + jv(-h * self._solve(f @ jn))
+            Vn = V + jv(-h * self._solve_mj(f @ jn))
             vt = Vn - (Vn * n).sum(axis=1)[:, None] * n
             sl = np.sqrt((vt * vt).sum(axis=1))
             t = vt / np.maximum(sl, 1e-300)[:, None]
@@ -1004,7 +1033,7 @@ class CollisionMonitor:
             Ft = -ft[:, None] * t
             if pp.friction_normal_pass:
                 # the normal forces again, with the friction's effect on the normal speeds
-                dvt = h * self._solve(jt(Ft))
+                dvt = h * self._solve_mj(jt(Ft))
                 f, _ = _nonneg_cholsolve(S, rhs0 + jn @ dvt, active=act)
                 fl = np.sqrt((Ft * Ft).sum(axis=1))
                 Ft *= np.minimum(1.0, pp.friction * f / np.maximum(fl, 1e-300))[:, None]
