@@ -410,6 +410,28 @@ def test_deterministic_for_a_seed(yscene):
     assert not np.array_equal(a.arrays["frame_points_mm"], c.arrays["frame_points_mm"])
 
 
+def test_chain_factor_is_mujocos_mass_matrix(yscene):
+    """The wire alone is a chain, and its factor is semiseparable: ``L[k, j] = alpha_k . S_j`` from the
+    articulated-body recursion over MuJoCo's ``crb`` and ``cdof`` (``chain_factor_kernel``). At random
+    bends of the wire, ``U U^T`` is the calibration's ``M_hat`` (``mj_fullM``: mass, armature, damping
+    and stiffness terms) and the chain's solves are MuJoCo's ``mj_solveM``."""
+    model, data, mon = _monitor(yscene)
+    assert mon._dof_prefix
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        data.qpos[mon._bend_qadr] = rng.normal(0.0, 0.3, len(mon._bend_qadr))
+        mon.calibrate()
+        assert mon._chain_on[0] == 1 and mon._chain_ok
+        full = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, mon._scratch, full)
+        U = mon._chain_U()
+        assert np.all(np.tril(U, -1) == 0)
+        np.testing.assert_allclose(U @ U.T, full, rtol=0, atol=1e-12 * np.abs(full).max())
+        for y in rng.standard_normal((3, model.nv)):
+            ref = mon._solve_mj(y)
+            np.testing.assert_allclose(mon._solve(y), ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
 def test_compiled_penalty_solve_matches_the_numpy_one(yscene, monkeypatch):
     """The query mode's wall response comes from one Warp kernel (``penalty_kernel``); the NumPy
     solve (``_penalty_numpy``, MuJoCo's sparse solves and the per-point Jacobians) is the reference:

@@ -622,7 +622,8 @@ class CollisionMonitor:
                 U = self._chain_U()
                 self._chain_ok = bool(np.all(np.isfinite(U))
                                       and np.allclose(U, self._U, rtol=0, atol=1e-9 * np.abs(self._U).max()))
-            if self._chain_ok:
+            # (every calibration: a factor with a non-positive or non-finite pivot is not used)
+            if self._chain_ok and self._chain_sd.min() > 0 and np.isfinite(self._chain_alpha).all():
                 self._chain_on[0] = 1
                 return
         self._chain_on[0] = 0
