@@ -170,6 +170,11 @@ def batch_case(batch_dir: Path, device: str, wires: int, steps: int, speed: floa
         mon.data.ctrl[mon.chain.push_actuator] = speed * (1.0 + 0.1 * k / max(1, wires))   # not all in lockstep
     for _ in range(3):
         batch.step()
+    # OpenBLAS's worker threads busy-wait for a while after the setup's parallel calls (the query's
+    # build, the first calibration's check): let them stop, else their spinning is counted as this
+    # process's CPU time and competes with the timed loop for the cores (measured: 1 wire, 816 -> ~1000
+    # wire-steps per CPU second)
+    time.sleep(0.5)
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         batch.step()
