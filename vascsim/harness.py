@@ -54,8 +54,10 @@ joint springs and dampers): ``p' = p + h v'`` and ``v' = v_free - h G f`` with `
 point's normal speed after this step without the wall (from MuJoCo's own forces of the step) and
 ``G`` the normal block of the one-step mobility ``J M_hat^-1 J^T`` over the touching points,
 ``M_hat = M + h D + h^2 K`` the matrix the model's integrator inverts (mass; joint and
-velocity-servo damping; joint stiffness for ``discrete``), factorised with MuJoCo's sparse tree
-factorisation every ``recalibrate_every`` steps (:meth:`CollisionMonitor.calibrate`). An explicit
+velocity-servo damping; joint stiffness for ``discrete``), factorised every ``recalibrate_every``
+steps (:meth:`CollisionMonitor.calibrate`): for a chain (the wire alone) by the articulated-body
+recursion over MuJoCo's composite inertias, whose factor is semiseparable (``L[k, j] =
+alpha_k . S_j``, solves in 18 multiply-adds a dof), else with MuJoCo's sparse tree factorisation. An explicit
 spring would have to stay below ``m / h^2`` per point, about 100 N/m for the tip of a 0.035"
 wire at 1 ms (effective masses of 1e-4 kg), i.e. millimetres of penetration; the implicit
 spring keeps the steady penetration at ``force / k`` (1 um for 0.1 N at the default 1e5 N/m).
@@ -63,7 +65,8 @@ The forces of all candidate points are solved together as the non-negative quadr
 the implicit springs define (an active set with a KKT check), so pushing points never pull.
 Coulomb friction is capped so that it never reverses the sliding velocity within a step.
 The whole solve is one compiled Warp kernel on the CPU (``_harness_kernels.penalty_kernel``:
-the Jacobian rows from MuJoCo's ``cdof``, ``M_hat = U U^T`` densely from MuJoCo's own factor);
+the Jacobian rows from MuJoCo's ``cdof``; the chain's generators, or ``M_hat = U U^T`` densely
+from MuJoCo's own factor);
 :meth:`CollisionMonitor._penalty_numpy` is the same solve in NumPy and MuJoCo's sparse solves,
 the reference of the tests and the fallback.
 
@@ -568,10 +571,11 @@ class CollisionMonitor:
 
     # ------------------------------------------------------------------ one-step mobility
     def calibrate(self) -> None:
-        """Factorise ``M_hat = M + h D + h^2 K`` at the current ``qpos`` (in a scratch ``MjData``, with
-        MuJoCo's sparse tree factorisation): the matrix the model's integrator inverts in a step
-        (mass; joint and velocity-servo damping for the implicit integrators; joint stiffness for
-        ``discrete``). :meth:`_solve` then applies ``M_hat^-1``."""
+        """Factorise ``M_hat = M + h D + h^2 K`` at the current ``qpos`` (in a scratch ``MjData``): the
+        matrix the model's integrator inverts in a step (mass; joint and velocity-servo damping for
+        the implicit integrators; joint stiffness for ``discrete``). For a chain, the generators of
+        its semiseparable factor (:meth:`_kernel_factor`); else, or when the chain's factor fails its
+        check, MuJoCo's sparse tree factorisation. :meth:`_solve` then applies ``M_hat^-1``."""
         import mujoco
 
         m, s = self.model, self._scratch
