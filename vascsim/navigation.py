@@ -89,9 +89,12 @@ class VesselPath:
         self._ab = np.diff(self.points, axis=0)
         self._l2 = np.einsum("ij,ij->i", self._ab, self._ab)
         self._l2_div = np.where(self._l2 > 0, self._l2, 1.0)
-        self._s_list = [float(x) for x in self.s]
-        self._r_list = [float(x) for x in self.radius]
-        self._p_list = [tuple(float(c) for c in q) for q in self.points]
+        self._lists = None          # (s, radius, points) as floats, made on the first lookup
+
+    def _floats(self):
+        if self._lists is None:
+            self._lists = (self.s.tolist(), self.radius.tolist(), [tuple(q) for q in self.points.tolist()])
+        return self._lists
 
     @property
     def length_mm(self) -> float:
@@ -103,20 +106,20 @@ class VesselPath:
 
     def at_xyz(self, s: float) -> tuple:
         """:meth:`at` as a tuple of three floats."""
-        S = self._s_list
+        S, _, P = self._floats()
         s = min(max(float(s), 0.0), S[-1])
         i = min(max(bisect.bisect_right(S, s) - 1, 0), len(S) - 2)
         s0, s1 = S[i], S[i + 1]
         ds = s1 - s0
         t = 0.0 if ds <= 0 else (s - s0) / ds
         u = 1 - t
-        a, b = self._p_list[i], self._p_list[i + 1]
+        a, b = P[i], P[i + 1]
         return (u * a[0] + t * b[0], u * a[1] + t * b[1], u * a[2] + t * b[2])
 
     def radius_at(self, s: float) -> float:
         """The lumen radius at arc length ``s``: linear between the vertices, clamped at the ends
         (``np.interp``'s rule, in floats)."""
-        S, R = self._s_list, self._r_list
+        S, R, _ = self._floats()
         x = float(s)
         if x > S[-1]:
             return R[-1]
