@@ -432,6 +432,25 @@ def test_chain_factor_is_mujocos_mass_matrix(yscene):
             np.testing.assert_allclose(mon._solve(y), ref, rtol=0, atol=1e-9 * np.abs(ref).max())
 
 
+def test_a_wire_with_another_jointed_body_keeps_the_dense_factor(yscene):
+    """A free body after the wire makes every wire point's dofs still a prefix, but the dofs are no
+    longer one chain: the monitor keeps MuJoCo's factor (the semiseparable form would be wrong)."""
+    from scenes.guidewire import guidewire_spec, wire_preset
+
+    spec = guidewire_spec(wire_preset("0.014"))
+    extra = spec.worldbody.add_body(name="extra", pos=[0.0, 0.01, 0.0])
+    extra.add_freejoint()
+    extra.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.002, 0, 0], mass=1e-3)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mon = CollisionMonitor(model, data, yscene.query, mode="query", inlet_site=None, prefix="wire_")
+    mon.calibrate()
+    assert not mon._chain_ok and mon._chain_on[0] == 0
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, mon._scratch, full)
+    np.testing.assert_allclose(mon._U @ mon._Ut, full, rtol=0, atol=1e-12 * np.abs(full).max())
+
+
 def test_compiled_penalty_solve_matches_the_numpy_one(yscene, monkeypatch):
     """The query mode's wall response comes from one Warp kernel (``penalty_kernel``); the NumPy
     solve (``_penalty_numpy``, MuJoCo's sparse solves and the per-point Jacobians) is the reference:

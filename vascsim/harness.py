@@ -617,6 +617,9 @@ class CollisionMonitor:
         semiseparable factor (``_harness_kernels.chain_factor_kernel``, 18 multiply-adds a row of a
         solve), checked once against :meth:`_dense_factor`; else (or if the check fails) the dense ``U``."""
         if self._dof_prefix and self._chain_ok is not False:
+            if self._chain_ok is None and not np.array_equal(self.model.dof_parentid, np.arange(self.model.nv) - 1):
+                self._chain_ok = False        # (not every dof is a child of the one before: not one chain)
+                return self._kernel_factor()
             if self._cmd_chain is None:
                 self._cmd_chain = self._chain_command()
             self._cmd_chain()
@@ -641,8 +644,9 @@ class CollisionMonitor:
         return U * self._chain_sd[None, :]
 
     def _chain_command(self):
-        """The recorded launch of ``chain_factor_kernel`` over the scratch data's ``crb``, ``cdof``
-        and ``qLDiagInv`` (zero-copy: MjData's buffers never move)."""
+        """The recorded launch of ``chain_factor_kernel`` over the scratch data's ``crb`` and ``cdof``
+        and the monitor's ``_arm_hat`` (zero-copy: MjData's buffers never move), and of
+        ``chain_solve_kernel`` over the generators and the ``_sv_in`` / ``_sv_out`` rows."""
         from . import _harness_kernels as K
         from .query import _wp
 
@@ -1652,7 +1656,11 @@ class ContactLog:
             j = i + 1
             while j < len(P) and len(P[j]) == len(P[i]):
                 j += 1
-            self._select(P[i:j])
+            try:
+                self._select(P[i:j])
+            except Exception:
+                self._pending = P[i:] + self._pending      # nothing is lost: the records not taken stay
+                raise
             i = j
 
     def _select(self, P) -> None:

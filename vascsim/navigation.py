@@ -121,6 +121,8 @@ class VesselPath:
         (``np.interp``'s rule, in floats)."""
         S, R, _ = self._floats()
         x = float(s)
+        if x != x:
+            return math.nan
         if x > S[-1]:
             return R[-1]
         if x < S[0]:
