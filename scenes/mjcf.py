@@ -172,11 +172,17 @@ def _site_size(radius_m: float) -> list:
     return [radius_m, 0.005, 0.005]
 
 
-def _wall_groups(walls, *, max_angle_deg=20.0, max_segments=12):
+def _wall_groups(walls, *, max_angle_deg=180.0, max_segments=None):
     """Index arrays of wall capsules that share a static body: a dome each, and runs of
     consecutive ring segments of a branch whose directions stay within ``max_angle_deg`` of the
-    run's first segment (at most ``max_segments``). Few bodies keep MuJoCo's broadphase memory
-    small; near-parallel capsules keep each body's bounding boxes tight."""
+    run's first segment (at most ``max_segments``; by default a branch's rings are one run).
+
+    MuJoCo's broadphase pairs bodies before its midphase walks each body's bounding-volume tree,
+    so fewer, larger static bodies cost less per step than many tight ones. Measured (plain
+    ``mj_step`` of the BraVa whole-brain scene, 77 121 geoms, 0.014" wire, same clock): runs of
+    at most 12 segments within 20 degrees, 2455 bodies, 5.1-5.5 ms a step (broadphase 3.1-3.4 ms);
+    one run a branch, 493 bodies, 3.9-4.0 ms (broadphase 2.1 ms); the same contacts. The vmtk
+    aorta scene is unchanged (0.861x / 0.862x CathSim per CPU second in the scene bench)."""
     groups = []
     if not len(walls):
         return groups
@@ -197,7 +203,7 @@ def _wall_groups(walls, *, max_angle_deg=20.0, max_segments=12):
             idx = ring[walls.segment[ring] == sgm]
             v = d[idx].sum(axis=0)
             v = v / max(np.linalg.norm(v), 1e-300)
-            if cur and (len(cur) >= max_segments or float(v @ ref) < cos_max):
+            if cur and ((max_segments is not None and len(cur) >= max_segments) or float(v @ ref) < cos_max):
                 groups.append(np.concatenate(cur))
                 cur, ref = [], None
             if ref is None:
