@@ -456,7 +456,10 @@ class CollisionMonitor:
         self._chain_S = np.zeros((model.nv, 6))
         self._chain_sd = np.zeros(model.nv)
         self._chain_on = np.zeros(1, np.int32)       # 1: the penalty kernel solves with them
-        self._chain_ok, self._cmd_chain = None, None
+        # (None: not yet checked against MuJoCo's factor; False: not one chain, every dof the child of
+        # the one before it, so the dense factor)
+        self._chain_ok = None if np.array_equal(model.dof_parentid, np.arange(model.nv) - 1) else False
+        self._cmd_chain = None
         self._arm_hat = np.zeros(model.nv)             # M_hat's armature at the last calibration
         self._factored = False                         # MuJoCo's factor of that M_hat (_mj_factor)
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
@@ -617,9 +620,6 @@ class CollisionMonitor:
         semiseparable factor (``_harness_kernels.chain_factor_kernel``, 18 multiply-adds a row of a
         solve), checked once against :meth:`_dense_factor`; else (or if the check fails) the dense ``U``."""
         if self._dof_prefix and self._chain_ok is not False:
-            if self._chain_ok is None and not np.array_equal(self.model.dof_parentid, np.arange(self.model.nv) - 1):
-                self._chain_ok = False        # (not every dof is a child of the one before: not one chain)
-                return self._kernel_factor()
             if self._cmd_chain is None:
                 self._cmd_chain = self._chain_command()
             self._cmd_chain()
@@ -734,27 +734,22 @@ class CollisionMonitor:
         return False
 
     def _solve(self, y: np.ndarray) -> np.ndarray:
-        """``M_hat^-1 y`` for ``y`` of shape ``(nv,)`` or ``(r, nv)``: with a chain's generators
-        (``chain_solve_kernel``) where the penalty kernel uses them, else MuJoCo's (:meth:`_solve_mj`)."""
-        if y.ndim == 1 and self._chain_on[0]:
+        """``M_hat^-1 y`` for ``y`` (nv,): with a chain's generators (``chain_solve_kernel``) where the
+        penalty kernel uses them, else MuJoCo's (:meth:`_solve_mj`)."""
+        if self._chain_on[0]:
             self._sv_in[0] = y
             self._cmd_chain_solve()
             return self._sv_out[0].copy()
         return self._solve_mj(y)
 
     def _solve_mj(self, y: np.ndarray) -> np.ndarray:
-        """``M_hat^-1 y`` with MuJoCo's ``mj_solveM`` (the NumPy reference's)."""
+        """``M_hat^-1 y`` for ``y`` (nv,) with MuJoCo's ``mj_solveM`` (the NumPy reference's)."""
         import mujoco
 
         self._mj_factor()
-        if y.ndim == 1:       # preallocated (1, nv) rows
-            self._sv_in[0] = y
-            mujoco.mj_solveM(self.model, self._scratch, self._sv_out, self._sv_in)
-            return self._sv_out[0].copy()
-        y2 = np.ascontiguousarray(y, dtype=np.float64)
-        x = np.empty_like(y2)
-        mujoco.mj_solveM(self.model, self._scratch, x, y2)
-        return x
+        self._sv_in[0] = y
+        mujoco.mj_solveM(self.model, self._scratch, self._sv_out, self._sv_in)
+        return self._sv_out[0].copy()
 
     # ------------------------------------------------------------------ stepping
     def step(self, n: int = 1) -> "WallContacts":

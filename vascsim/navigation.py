@@ -744,7 +744,6 @@ class Driver:
         self.graph = graph            # with polylines (branch_polylines): tells a wrong turn at a joint
         self.polylines = polylines or {}
         self._alts, self._alts_path = None, None
-        self._tip_last = monitor.chain.points_m(monitor.data)[-1] / MM
         self.switches = 0
         m = monitor.model
         self.chain = monitor.chain
@@ -790,12 +789,11 @@ class Driver:
         m.opt.gravity[:] = self._gravity
 
     def _tip_geometry(self, data, ax):
-        """Tip point ``T`` (mm, as last observed) and the unit direction the shaped tip bends toward, seen across the
-        direction ``ax`` (three floats, unit): from the shaft body's own frame (the tip's rest bend
-        turns about that frame's x axis toward its -y; the hinge chain has no twist, so the frame
-        carries the wire's roll), projected off ``ax``; the direction as three floats."""
+        """The unit direction the shaped tip bends toward, seen across the unit direction ``ax``
+        (three floats each): from the shaft body's own frame (the tip's rest bend turns about that
+        frame's x axis toward its -y; the hinge chain has no twist, so the frame carries the wire's
+        roll), projected off ``ax``."""
         ch = self.chain
-        T = self._tip_last
         k0 = max(1, ch.n - self.n_tip)                 # first capsule of the shaped tip
         R = data.xmat[ch.bodies[k0 - 1]].tolist()      # row-major 3 x 3: the y axis is R[1], R[4], R[7]
         g = -self._bend_sign
@@ -803,7 +801,7 @@ class Driver:
         c = bx * ax[0] + by * ax[1] + bz * ax[2]
         bx, by, bz = bx - c * ax[0], by - c * ax[1], bz - c * ax[2]
         nb = math.sqrt(bx * bx + by * by + bz * bz)
-        return T, ((bx / nb, by / nb, bz / nb) if nb > 1e-9 else (bx, by, bz))
+        return (bx / nb, by / nb, bz / nb) if nb > 1e-9 else (bx, by, bz)
 
     def _ctrl_max(self, m):
         """The push and spin control limits (read at the first control: the drive never changes them)."""
@@ -844,7 +842,7 @@ class Driver:
             ax = (hx - qx, hy - qy, hz - qz)
             na = max(math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2]), 1e-12)
             ax = (ax[0] / na, ax[1] / na, ax[2] / na)
-            T, (bx, by, bz) = self._tip_geometry(d, ax)
+            bx, by, bz = self._tip_geometry(d, ax)
             fx, fy, fz = self.path.at_xyz(s_ref + look)
             u = (fx - hx, fy - hy, fz - hz)
             c = u[0] * ax[0] + u[1] * ax[1] + u[2] * ax[2]
@@ -915,12 +913,9 @@ class Driver:
         the route's by a quarter radius. None while it follows the route."""
         if self._alts is None or self._alts_path is not self.path:
             self._alts, self._alts_path = self._joint_alternatives(), self.path
-            # the stretch of the route past each joint
-            self._alts_window = [(float(x[0]) - float(x[1]), float(x[0]) + 6.0 * float(x[1]) + 10.0) for x in self._alts]
-        for k, (lo, hi) in enumerate(self._alts_window):
-            if not lo <= s <= hi:
+        for s_j, r_j, c, alts in self._alts:
+            if not (s_j - r_j <= s <= s_j + 6.0 * r_j + 10.0):     # the stretch of the route past the joint
                 continue
-            s_j, r_j, c, alts = self._alts[k]
             dc = T - c
             if dc @ dc < (1.5 * r_j) ** 2:
                 return None
@@ -935,7 +930,6 @@ class Driver:
         st, p = self.state, self.p
         self.steps += 1
         T = wc.position_mm[-1]
-        self._tip_last = T
         win_lo = st.s_tip - 10.0
         win_hi = st.s_tip + 10.0 if self.steps > 1 else self.path.length_mm
         s, dist = self.path.project(T, lo=win_lo, hi=win_hi)
