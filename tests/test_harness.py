@@ -582,3 +582,92 @@ def test_cli_writes_the_run_folder(yscene, tmp_path):
     assert main(["harness", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2")]) == 2
     assert main(["harness", str(yscene.path), "--out", str(tmp_path / "r3"), "--target", "end_42"]) == 2
     assert not (tmp_path / "r3").exists()
+
+
+# ----------------------------------------------------------------------------- step rejection
+def _pressed_wire(scene, timestep=None, **kw):
+    """A monitor whose wire, posed along the straight tube, is shifted 0.2 mm into the wall."""
+    model = mujoco.MjModel.from_xml_path(str(scene.path / "scene.xml"))
+    if timestep is not None:
+        model.opt.timestep = timestep
+    data = mujoco.MjData(model)
+    mon = CollisionMonitor(model, data, scene.query, mode="query", **kw)
+    path = plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=1)
+    pose_wire_along(model, data, mon.chain, path.points[path.s <= 30.0])
+    base = int(mon.chain.bodies[0])
+    model.body_pos[base] += (2.0 - mon.chain.radius_mm + 0.2) * 1e-3 * np.array([0.0, 1.0, 0.0])
+    return model, data, mon
+
+
+def test_a_refined_step_is_that_many_steps_of_the_finer_model(tube):
+    """A step taken at level 1 (2 sub-steps) is two steps of the same model and monitor at half
+    the timestep, to round-off (the two factorisations of ``M_hat`` differ in the last bits, which
+    the pressed wire's push servo and wall force amplify to ~1e-6 relative), and far from one plain
+    step; the caller sees one step of the model's own timestep."""
+    ma, da, a = _pressed_wire(tube)
+    h = float(ma.opt.timestep)
+    mb, db, b = _pressed_wire(tube, timestep=h / 2)
+    mc, dc, c = _pressed_wire(tube, penalty=PenaltyParams(max_halvings=0))
+    a._set_level(1)
+    a._hold = 10 ** 6
+    out = a.step()
+    b.step(2)
+    c.step()
+    assert out.step == 1 and a.steps == 1 and out.time_s == 0.0
+    assert da.time == pytest.approx(h, abs=1e-15) and ma.opt.timestep == h
+    for f, tol in (("qpos", 1e-9), ("qvel", 1e-5), ("qfrc_applied", 1e-5)):
+        x, y, z = getattr(da, f), getattr(db, f), getattr(dc, f)
+        scale = np.abs(y).max()
+        np.testing.assert_allclose(x, y, rtol=0, atol=tol * scale, err_msg=f)
+        assert np.abs(z - y).max() > 100 * tol * scale, f      # (one step of h is another answer)
+    assert np.abs(da.qfrc_applied).max() > 0      # the wall pushed
+    for mon in (a, b, c):
+        mon.detach()
+
+
+def test_a_rejected_step_is_taken_again_from_its_start(tube):
+    """With a rejection threshold every contact exceeds, the pressed wire's steps are rejected and
+    taken again down to ``max_halvings``: the outputs stay one per step of the model's timestep, the
+    controls the caller set for each step stay in force, and a snapshot taken again from the same
+    start reproduces the same step."""
+    pp = PenaltyParams(reject_penetration_frac=1e-9, max_halvings=2, refine_hold_steps=3)
+    model, data, mon = _pressed_wire(tube, penalty=pp)
+    h = float(model.opt.timestep)
+    push = model.actuator("wire/wire_push").id
+    times = []
+    for k in range(12):
+        data.ctrl[push] = 0.001 * k
+        wc = mon.step()
+        times.append(wc.time_s)
+        assert wc.step == k + 1 and data.ctrl[push] == 0.001 * k
+    np.testing.assert_allclose(times, h * np.arange(12), atol=1e-12)
+    assert data.time == pytest.approx(12 * h, abs=1e-12) and model.opt.timestep == h
+    ref = mon.refine
+    assert ref["rejected_steps"] >= 1 and ref["max_level"] == 2 and ref["refined_steps"] >= 1
+    # from a snapshot, the same step twice
+    snap = dict(state=np.zeros_like(mon._snaps[0]["state"]), ok=None)
+    mon._snapshot(snap)
+    mon._finish_half(mon._query_half())
+    q1 = data.qpos.copy()
+    mon._restore(snap)
+    mon._finish_half(mon._query_half())
+    np.testing.assert_array_equal(data.qpos, q1)
+    mon.detach()
+
+
+def test_step_rejection_off_is_the_plain_step(yscene):
+    """``max_halvings=0`` takes no sub-steps; a run that never exceeds the threshold is the same
+    with rejection on."""
+    off = run_scenario(yscene, target=2, mode="query", steps=600, seed=3, drive=FAST,
+                       penalty=PenaltyParams(max_halvings=0))
+    on = run_scenario(yscene, target=2, mode="query", steps=600, seed=3, drive=FAST)
+    assert on.summary["refine"]["rejected_steps"] == 0 and off.summary["refine"]["substeps"] == 0
+    for k in ("position_mm", "penetration_mm", "applied_force_n", "step_tip_mm"):
+        np.testing.assert_array_equal(on.arrays[k], off.arrays[k])
+
+
+def test_step_rejection_parameters_are_checked():
+    for bad in ({"max_halvings": -1}, {"max_halvings": 7}, {"max_halvings": 1.5}, {"refine_hold_steps": 0},
+                {"reject_penetration_frac": 0.0}, {"reject_penetration_frac": float("nan")}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            PenaltyParams(**bad)

@@ -10,16 +10,15 @@ T-junction into 1.3 mm vessels (the demo network's basilar tip) the tip cannot p
 branch; retracting and retrying with another roll, and sweeping every roll while creeping in (tried,
 not kept), do not get it in. A more sharply shaped tip (a wire option of ``scenes``) would.
 
-Known limit (``test_thin_wire_stays_inside_at_a_65_degree_side_branch``, strict xfail): with the
-0.014" preset at the scene's 1 ms step, from about step 1150 the tip's last bending joints swing
-back and forth while the tip is held about 8 mm into the side branch; tip points move 0.2-1.5 mm
-per step and at step 1257 (1302 before this change) a point near the joint is pushed
-about 0.4 mm through the side branch's wall. Native mode (MuJoCo's own contacts) escapes there too
-(step 1477), and at a 0.5 ms step the same query-mode run stays inside for 5000 steps (max
-penetration 0.016 mm; ``test_thin_wire_at_half_the_step_stays_inside``): a step-size limit of the
-thin wire's dynamics in contact, not a candidate miss (every penetrating point was in the solve;
-the one-step snap that a candidate miss would let through is ``tests/test_harness_snap.py``).
-Not settled: stiffness, damping, friction, refactorising every step, 3 samples per capsule.
+Step rejection (``test_thin_wire_stays_inside_at_a_65_degree_side_branch``): with the 0.014" preset
+at the scene's 1 ms step, from about step 1150 the tip's last bending joints swing back and forth
+while the tip is held about 8 mm into the side branch, and without step rejection
+(``PenaltyParams.max_halvings=0``, strict xfail) a point near the joint is pushed about 0.4 mm
+through the side branch's wall at step 1257. Native mode (MuJoCo's own contacts) escapes there too
+(step 1477); at a 0.5 ms step the same run stays inside (``test_thin_wire_at_half_the_step_stays_inside``):
+a step-size limit of the thin wire's dynamics in contact, not a candidate miss (the one-step snap
+that a candidate miss would let through is ``tests/test_harness_snap.py``). The monitor now takes
+such a step again in 2 or 4 sub-steps and keeps the finer step for a while, so the run stays inside.
 """
 
 from __future__ import annotations
@@ -33,6 +32,7 @@ mujoco = pytest.importorskip("mujoco")
 pytest.importorskip("warp")
 
 from recon.graph import VascularGraph  # noqa: E402
+from vascsim.harness import PenaltyParams  # noqa: E402
 from vascsim.navigation import DriveParams  # noqa: E402
 from vascsim.scenario import load_scene, run_scenario  # noqa: E402
 
@@ -86,18 +86,31 @@ def side65_thin(tmp_path_factory):
     return d, end
 
 
-@pytest.mark.xfail(strict=True, reason="0.014-inch wire at 1 ms steps: the tip's joints swing in contact near the "
-                                       "joint and a point is pushed through the side branch's wall at step "
-                                       "~1257 (native mode too); inside at 0.5 ms; see the module docstring")
 def test_thin_wire_stays_inside_at_a_65_degree_side_branch(side65_thin):
     """The 0.014" wire in query mode through the 65-degree side branch at the scene's step: no
-    escape and no excursion beyond the wire radius (the issue-6 bar)."""
+    escape and no excursion beyond the wire radius (the issue-6 bar), with the steps where the tip
+    swings taken again in sub-steps; their inner configurations stay shallow too."""
     d, end = side65_thin
     res = run_scenario(load_scene(d), target=end, mode="query", steps=1500, seed=0, drive=FAST)
     s = res.summary
     assert not s["escaped"], f"escaped at step {s['steps']} ({s['stop_reason']})"
     assert s["max_excursion_mm"] <= s["wire"]["radius_mm"]
-    assert s["max_penetration_mm"] < s["wire"]["radius_mm"]
+    r = s["wire"]["radius_mm"]
+    assert s["max_penetration_mm"] <= PenaltyParams().reject_penetration_frac * r
+    ref = s["refine"]
+    assert ref["rejected_steps"] > 0 and ref["refined_steps"] > 0
+    assert ref["substep_max_penetration_mm"] < 0.5 * r
+    assert s["timestep_s"] == 0.001 and s["simulated_seconds"] == pytest.approx(1.5)
+
+
+@pytest.mark.xfail(strict=True, reason="0.014-inch wire at 1 ms steps without step rejection: the tip's joints "
+                                       "swing in contact near the joint and a point is pushed through the side "
+                                       "branch's wall at step ~1257 (native mode too); see the module docstring")
+def test_thin_wire_without_step_rejection_stays_inside(side65_thin):
+    d, end = side65_thin
+    res = run_scenario(load_scene(d), target=end, mode="query", steps=1500, seed=0, drive=FAST,
+                       penalty=PenaltyParams(max_halvings=0))
+    assert not res.summary["escaped"], f"escaped at step {res.summary['steps']}"
 
 
 def test_thin_wire_at_half_the_step_stays_inside(side65_thin):

@@ -157,6 +157,16 @@ class PenaltyParams:
         Candidates that can move more than this fraction of the wire radius within the step are
         constrained by the wall where their free motion takes them (a second query of those points),
         linearised there, rather than by the wall nearest to where they start.
+    max_halvings : int
+        Step rejection: when a step leaves a wire point escaped or deeper in the wall than
+        ``reject_penetration_frac`` of the wire radius (and the step before it did not), the step is
+        taken again from its start state in 2, 4, ... sub-steps of half, a quarter, ... of the
+        model's timestep, at most this many halvings (0: off). The finer step is kept for
+        ``refine_hold_steps`` steps, then coarsened one level at a time. The answers of the
+        configurations inside a refined step are not returned (:attr:`CollisionMonitor.refine`
+        counts them and their deepest penetration).
+    reject_penetration_frac : float
+    refine_hold_steps : int
     """
 
     stiffness_n_per_m: float = 1.0e5
@@ -169,6 +179,9 @@ class PenaltyParams:
     reach_factor: float = 1.5
     reach_passes: int = 3
     speculative_frac: float = 1.0
+    max_halvings: int = 2
+    reject_penetration_frac: float = 0.25
+    refine_hold_steps: int = 100
 
     def __post_init__(self):
         v = self.stiffness_n_per_m
@@ -182,6 +195,13 @@ class PenaltyParams:
             raise InputError(f"PenaltyParams.recalibrate_every={self.recalibrate_every!r}: expected an integer >= 1")
         if not (isinstance(self.reach_passes, int) and self.reach_passes >= 0):
             raise InputError(f"PenaltyParams.reach_passes={self.reach_passes!r}: expected an integer >= 0")
+        if not (isinstance(self.max_halvings, int) and 0 <= self.max_halvings <= 6):
+            raise InputError(f"PenaltyParams.max_halvings={self.max_halvings!r}: expected an integer 0..6")
+        if not (isinstance(self.refine_hold_steps, int) and self.refine_hold_steps >= 1):
+            raise InputError(f"PenaltyParams.refine_hold_steps={self.refine_hold_steps!r}: expected an integer >= 1")
+        v = self.reject_penetration_frac
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise InputError(f"PenaltyParams.reject_penetration_frac={v!r}: expected a positive fraction")
 
 
 # ----------------------------------------------------------------------------- the wire
@@ -464,6 +484,17 @@ class CollisionMonitor:
         self._factored = False                         # MuJoCo's factor of that M_hat (_mj_factor)
         self._k_implicit = _dof_stiffness(model) if _uses_stiffness(model) else None
         self._since_cal = 0
+        # step rejection (query mode, PenaltyParams.max_halvings): the level of the sub-steps
+        # (2**level per step), the steps left at it, the start states of the last two steps
+        self._h0 = self.h
+        self._level, self._hold, self._cal_level = 0, 0, 0
+        self._kerns = {}
+        self._state_spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        nstate = mujoco.mj_stateSize(model, self._state_spec)
+        self._snaps = [dict(state=np.zeros(nstate), ok=None) for _ in range(2)]
+        self._snap_i = 0
+        self.refine = {"rejected_steps": 0, "refined_steps": 0, "substeps": 0,
+                       "substep_max_penetration_mm": 0.0, "max_level": 0}
 
         # ---- wall and sheath geoms
         kind = model.geom_user[:, 0] if model.nuser_geom >= 1 else np.zeros(model.ngeom)
@@ -753,33 +784,175 @@ class CollisionMonitor:
 
     # ------------------------------------------------------------------ stepping
     def step(self, n: int = 1) -> "WallContacts":
-        """Take ``n`` MuJoCo steps with the monitor in the loop; returns the last step's output."""
+        """Take ``n`` MuJoCo steps with the monitor in the loop; returns the last step's output (the
+        configuration each step started from). In query mode with ``PenaltyParams.max_halvings``,
+        a step that leaves the wire escaped or deep in the wall is taken again in sub-steps."""
+        out = None
+        for _ in range(int(n)):
+            if self.mode == "query" and self.penalty.max_halvings > 0:
+                out = self._adaptive_step()
+            else:
+                out = self._finish_half(self._query_half())
+        return out
+
+    def _query_half(self):
+        """``mj_step1``, the query of the configuration it made, the classification and (query mode)
+        the wall response: the first half of a step; returns :meth:`_respond`'s output."""
         import mujoco
 
-        out = None
         tm, tc = self.timing, self.timing_cpu
         clock, cpu = time.perf_counter, time.thread_time
-        for _ in range(int(n)):
-            t0, c0 = clock(), cpu()
-            mujoco.mj_step1(self.model, self.data)
-            t1, c1 = clock(), cpu()
-            self._gather()
-            self._stage.run(warm=self.queries > 0)
-            t2, c2 = clock(), cpu()
-            self.queries += 1
-            pre = self._respond(fresh=True)
-            t3, c3 = clock(), cpu()
-            mujoco.mj_step2(self.model, self.data)
-            t4, c4 = clock(), cpu()
-            out = self._finish(pre)
-            t5, c5 = clock(), cpu()
-            tm["mujoco_s"] += (t1 - t0) + (t4 - t3)
-            tm["query_s"] += t2 - t1
-            tm["monitor_s"] += (t3 - t2) + (t5 - t4)
-            tc["mujoco_s"] += (c1 - c0) + (c4 - c3)
-            tc["query_s"] += c2 - c1
-            tc["monitor_s"] += (c3 - c2) + (c5 - c4)
+        t0, c0 = clock(), cpu()
+        mujoco.mj_step1(self.model, self.data)
+        t1, c1 = clock(), cpu()
+        self._gather()
+        self._stage.run(warm=self.queries > 0)
+        t2, c2 = clock(), cpu()
+        self.queries += 1
+        pre = self._respond(fresh=True)
+        t3, c3 = clock(), cpu()
+        tm["mujoco_s"] += t1 - t0
+        tm["query_s"] += t2 - t1
+        tm["monitor_s"] += t3 - t2
+        tc["mujoco_s"] += c1 - c0
+        tc["query_s"] += c2 - c1
+        tc["monitor_s"] += c3 - c2
+        return pre
+
+    def _finish_half(self, pre) -> "WallContacts":
+        """``mj_step2`` and the output of the configuration :meth:`_query_half` queried."""
+        import mujoco
+
+        tm, tc = self.timing, self.timing_cpu
+        clock, cpu = time.perf_counter, time.thread_time
+        t3, c3 = clock(), cpu()
+        mujoco.mj_step2(self.model, self.data)
+        t4, c4 = clock(), cpu()
+        out = self._finish(pre)
+        t5, c5 = clock(), cpu()
+        tm["mujoco_s"] += t4 - t3
+        tm["monitor_s"] += t5 - t4
+        tc["mujoco_s"] += c4 - c3
+        tc["monitor_s"] += c5 - c4
         return out
+
+    # ---- step rejection
+    def _bad(self, pre) -> bool:
+        """The configuration just queried is escaped, not finite or deeper in the wall than
+        ``reject_penetration_frac`` of the wire radius."""
+        lim = self.penalty.reject_penetration_frac * self.chain.radius_mm
+        pen = pre["pen"]
+        return bool(self._escaped_now or not np.isfinite(self._pos_mm).all() or (len(pen) and pen.max() > lim))
+
+    def _set_level(self, level: int) -> None:
+        """Step with ``2**level`` sub-steps of ``h0 / 2**level`` from now on (its own recorded
+        kernels; ``M_hat`` is refactorised for the new step)."""
+        if level == self._level:
+            return
+        self._kerns[self._level] = self._kern
+        self._level = level
+        self.h = self._h0 / 2 ** level
+        self.model.opt.timestep = self.h
+        self._diag_hat = (_dof_damping_total(self.model) * self.h * _uses_damping(self.model)
+                          + _dof_stiffness(self.model) * self.h ** 2 * _uses_stiffness(self.model))
+        self._kern = self._kerns.get(level)     # (None: built by the next _gather at this h)
+        self._calibrated = False
+        self.refine["max_level"] = max(self.refine["max_level"], level)
+
+    def _snapshot(self, snap) -> None:
+        """The start state of a step: MuJoCo's integration state (with this step's inputs) and the
+        monitor's own."""
+        import mujoco
+
+        d = self.data
+        mujoco.mj_getState(self.model, d, snap["state"], self._state_spec)
+        snap.update(mine=self._mine.copy(), qmine=self._qmine.copy(), active=self._active.copy(),
+                    was_active=self._was_active.copy(), since_cal=self._since_cal, steps=self.steps,
+                    ctrl=d.ctrl.copy(), xfrc=d.xfrc_applied.copy(), user_q=d.qfrc_applied - self._mine)
+
+    def _restore(self, snap) -> None:
+        import mujoco
+
+        mujoco.mj_setState(self.model, self.data, snap["state"], self._state_spec)
+        self._mine[:] = snap["mine"]
+        self._qmine[:] = snap["qmine"]
+        self._active[:] = snap["active"]          # (in place: the kernels read it zero-copy)
+        self._was_active[:] = snap["was_active"]
+        self._since_cal = snap["since_cal"]
+        self.steps = snap["steps"]
+
+    def _inputs_of(self, snap) -> None:
+        """The caller's inputs of the step ``snap`` started (controls and applied forces)."""
+        d = self.data
+        d.ctrl[:], d.xfrc_applied[:] = snap["ctrl"], snap["xfrc"]
+        d.qfrc_applied[:] = snap["user_q"] + self._mine
+
+    def _substeps(self, pre, *, check: bool):
+        """The rest of a step at the current level after its first :meth:`_query_half` (``pre``).
+        Returns ``(output of the first sub-step, whether an inner configuration was bad)``; with
+        ``check`` and a finer level left, stops at the first bad one (the step is taken again)."""
+        out = self._finish_half(pre)
+        can_refine = check and self._level < self.penalty.max_halvings
+        worst = 0.0
+        for _ in range(2 ** self._level - 1):
+            p = self._query_half()
+            if check and self._bad(p):
+                if can_refine:
+                    return out, True
+            if len(p["pen"]):
+                worst = max(worst, float(p["pen"].max()))
+            self._finish_half(p)
+        self.refine["substeps"] += 2 ** self._level - 1
+        self.refine["substep_max_penetration_mm"] = max(self.refine["substep_max_penetration_mm"], worst)
+        return out, False
+
+    def _redo(self, snap):
+        """Take the step that started at ``snap`` again at the next finer level, and finer while its
+        inner configurations go bad (up to ``max_halvings``); returns its first sub-step's output."""
+        pp = self.penalty
+        while True:
+            self.refine["rejected_steps"] += 1
+            self._restore(snap)
+            self._set_level(self._level + 1)
+            self._hold = pp.refine_hold_steps
+            self.model.opt.timestep = self.h
+            self._inputs_of(snap)
+            out, inner_bad = self._substeps(self._query_half(), check=True)
+            if not inner_bad:
+                self.steps = snap["steps"] + 1
+                return out
+
+    def _adaptive_step(self) -> "WallContacts":
+        pp = self.penalty
+        try:
+            cur, prev = self._snaps[self._snap_i], self._snaps[self._snap_i ^ 1]
+            self._snap_i ^= 1
+            self.model.opt.timestep = self.h
+            self._snapshot(cur)
+            pre = self._query_half()
+            bad = self._bad(pre)
+            # the step's start is bad and the last step made it: that step again, finer
+            while bad and prev["ok"] and self._level < pp.max_halvings:
+                self._redo(prev)
+                self._inputs_of(cur)
+                self._snapshot(cur)
+                pre = self._query_half()
+                bad = self._bad(pre)
+            cur["ok"] = not bad
+            out, inner_bad = self._substeps(pre, check=not bad)
+            if inner_bad:                      # a configuration inside this step: it again, finer
+                out = self._redo(cur)
+            if self._level:
+                self.refine["refined_steps"] += 1
+            out.step = self.steps = cur["steps"] + 1
+            if self._level:
+                self._hold -= 1
+                if self._hold <= 0:
+                    self._set_level(self._level - 1)
+                    self._hold = pp.refine_hold_steps
+            return out
+        finally:
+            self.model.opt.timestep = self._h0
 
     def update(self, *, refresh: bool = True) -> "WallContacts":
         """After a plain ``mujoco.mj_step``: query the current configuration, set the forces for the

@@ -389,6 +389,9 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
         "nbody": int(model.nbody), "ngeom": int(model.ngeom),
         "servo_fix": {k: {"kv": list(v["kv"]), "forcerange": v["forcerange"], "why": v["why"]} for k, v in servo_fix.items()},
         "penalty": asdict(penalty) if mode == "query" else None,
+        # steps taken again in sub-steps (PenaltyParams.max_halvings) and what their inner
+        # configurations reached (not in the records: those are the steps' start configurations)
+        "refine": dict(mon.refine) if mode == "query" else None,
         "drive": asdict(drive),
         "scene": str(scene.path),
     }

@@ -56,6 +56,14 @@ def run(args) -> int:
     print(f"vascsim harness: {s['mode']} mode, target {s['target']}: {s['stop_reason']} after {s['steps']} steps "
           f"({s['simulated_seconds']:.3f} s simulated in {s['wall_seconds']:.2f} s, {s['steps_per_second']:.0f} steps/s); "
           f"progress {s['progress_mm']:.1f}/{s['path_length_mm']:.1f} mm; wall penetration max "
-          f"{s['max_penetration_mm']:.3f} mm, p95 {s['p95_penetration_mm']:.3f} mm; {s['contacts']} contact records "
-          f"-> {args.out}", file=sys.stderr)
+          f"{s['max_penetration_mm']:.3f} mm, p95 {s['p95_penetration_mm']:.3f} mm; {s['contacts']} contact records"
+          f"{_refined(s.get('refine'))} -> {args.out}", file=sys.stderr)
     return 0
+
+
+def _refined(r) -> str:
+    """``; N steps in sub-steps (...)`` when the monitor took steps again in sub-steps, else ''."""
+    if not r or not r.get("refined_steps"):
+        return ""
+    return (f"; {r['refined_steps']} steps in sub-steps after {r['rejected_steps']} rejections (deepest inner "
+            f"penetration {r['substep_max_penetration_mm']:.3f} mm)")
