@@ -65,7 +65,7 @@ from recon.errors import InputError
 
 from ._geometry import quat_z_to
 from .guidewire import WireParams, guidewire_spec
-from .proxies import DOME_SOURCE, DOME_TARGET, RING, LumenProxies, WallProxies
+from .proxies import DOME_SOURCE, DOME_TARGET, PATCH, RING, LumenProxies, WallProxies
 
 __all__ = ["SceneOptions", "Inlet", "build_mjcf_spec", "write_mjcf", "compare_models",
            "GEOM_USER", "WALL_GROUP", "LUMEN_GROUP", "SURFACE_GROUP", "WALL_PRIORITY"]
@@ -190,7 +190,7 @@ def _wall_groups(walls, *, max_angle_deg=180.0, max_segments=None):
     cos_max = math.cos(math.radians(max_angle_deg))
     for bid in np.unique(walls.branch):
         sel = np.nonzero(walls.branch == bid)[0]
-        for kd in (DOME_TARGET, DOME_SOURCE):
+        for kd in (DOME_TARGET, DOME_SOURCE, PATCH):
             dome = sel[walls.kind[sel] == kd]
             if len(dome):
                 groups.append(dome)
@@ -362,7 +362,7 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         body.inertia = [1e-3, 1e-3, 1e-3]
         return body, (o, rot)
 
-    kind_tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds"}
+    kind_tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds", PATCH: "pt"}
     groups = _wall_groups(walls)
     n_elements = len(walls) + len(lumen) + len(groups)
     split = part_elements is not None and n_elements > part_elements

@@ -31,6 +31,12 @@ Two kinds of proxy come out of the cross-sections of each branch (``s``, ``cente
   ``w`` outside the lumen union, where capsule axes live) is sampled and the largest ball there
   that touches no wall capsule is the gap (its diameter is reported and compared with the
   thinnest instrument the scene declares). Vessel ends of degree 1 (inlet, outlets) stay open.
+  Where that ball is wider than ``patch_clearance_frac`` of the instrument's radius, *patch
+  spheres* close it (:func:`_patch_gaps`): greedily, at the widest sample, a sphere of the
+  sample's distance to the lumen union (so it reaches into no lumen and blocks no entrance),
+  until every sample is within the target. At a large vessel's junction with a small one (an
+  aortic arch and its supra-aortic branches) the cut parent capsules, fat as the parent, leave
+  holes of several mm that the small branch's rings do not cover.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ __all__ = ["ProxyParams", "Sections", "LumenProxies", "WallProxies", "centerline
            "refine_sections", "densify_sections", "junction_sections"]
 
 # wall capsule kinds (``WallProxies.kind``)
-RING, DOME_TARGET, DOME_SOURCE = 0, 1, 2
+RING, DOME_TARGET, DOME_SOURCE, PATCH = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,12 @@ class ProxyParams:
         branch's lumen; deeper parts are cut away.
     trim_spacing_frac : float
         Axis sampling step for the cut, as a fraction of ``w``.
+    patch_clearance_frac : float or None
+        Junction gaps wider than this fraction of the thinnest instrument's diameter (a sampled
+        ball of clearance above ``patch_clearance_frac * radius``) get patch spheres until none is
+        (None: no patches; the gap is only measured).
+    max_patches : int
+        Upper bound on the patch spheres of a scene (the report says if the gaps were not all closed).
     """
 
     refine: int = 1
@@ -115,6 +127,8 @@ class ProxyParams:
     dome_segments: int = 4
     entrance_tol_frac: float = 0.05
     trim_spacing_frac: float = 0.5
+    patch_clearance_frac: float | None = 0.25
+    max_patches: int = 20_000
 
     def __post_init__(self):
         if not (isinstance(self.refine, int) and self.refine >= 1):
@@ -135,6 +149,11 @@ class ProxyParams:
             raise InputError(f"dome_segments={self.dome_segments}: expected >= 1")
         if not self.entrance_tol_frac >= 0:
             raise InputError(f"entrance_tol_frac={self.entrance_tol_frac!r}: expected >= 0")
+        if self.patch_clearance_frac is not None and not (np.isfinite(self.patch_clearance_frac)
+                                                          and 0 < self.patch_clearance_frac <= 1):
+            raise InputError(f"patch_clearance_frac={self.patch_clearance_frac!r}: expected a fraction in (0, 1] or None")
+        if not (isinstance(self.max_patches, int) and self.max_patches >= 0):
+            raise InputError(f"max_patches={self.max_patches!r}: expected an integer >= 0")
 
 
 @dataclass
@@ -584,7 +603,8 @@ class WallProxies:
                                 the end segment for domes)
     ring : (n,) int64           angular index within the ring
     piece : (n,) int64          index of the piece after cutting (0 if uncut)
-    kind : (n,) int64           0 ring, 1 dome at the branch target, 2 dome at the branch source
+    kind : (n,) int64           0 ring, 1 dome at the branch target, 2 dome at the branch source,
+                                3 patch sphere closing a junction gap (``p0 == p1``)
     level : (n,) int64          meridian step for domes, 0 for rings
     ring_count : dict[int, int] branch id -> K
     report : dict               counts, gaps, envelope errors (see :func:`wall_proxies`)
@@ -736,7 +756,18 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
     wp = WallProxies(pieces["p0"], pieces["p1"], pieces["radius"], pieces["branch"], pieces["segment"],
                      pieces["ring"], pieces["piece"], pieces["kind"], pieces["level"], ring_count, report)
     if measure_gaps:
-        jg = _junction_gaps(wp, lumen, pieces["cut_segments"], end_caps, probe, open_ends)
+        q, wq, bq, sq = _junction_samples(wp, lumen, pieces["cut_segments"], end_caps, open_ends)
+        clear = min_capsule_clearance(q, wp.p0, wp.p1, wp.radius, reach=2.0 * probe, chunk=20_000)
+        if params.patch_clearance_frac is not None and len(q):
+            target = params.patch_clearance_frac * probe
+            c, rs, pb, clear, left = _patch_gaps(q, sq, bq, wq, clear, target, params.max_patches)
+            if len(c):
+                wp = _with_patches(wp, c, rs, pb, lumen)
+                report["count"] = int(len(wp))
+            report["patch_spheres"] = int(len(c))
+            report["patch_target_clearance_mm"] = float(target)
+            report["patch_gaps_left"] = int(left)
+        jg = _gap_report(q, bq, clear, probe)
         report.update(jg)
         report["gap_max_mm"] = float(max(0.0, report["ring_gap_max_mm"], jg["junction_gap_max_mm"]))
         report["gap_below_instrument"] = bool(report["gap_max_mm"] < thinnest_instrument_mm)
@@ -835,8 +866,9 @@ def _perp_basis(w):
     return a, np.cross(w, a)
 
 
-def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_caps, probe, open_ends=()):
-    """Largest wall gap near junctions, sampled on the wall's mid-surface (see module doc).
+def _junction_samples(walls: WallProxies, lumen: LumenProxies, cut_segments, end_caps, open_ends=()):
+    """Samples of the wall's mid-surface near junctions (see module doc): ``(q (m, 3), w (m,),
+    branch (m,), distance to the lumen union (m,))``.
 
     Samples past the end plane of an open vessel end and within ``reach`` of its centre
     (``open_ends``: (centre, outward tangent, reach) of the end cross-section, whose plane is the
@@ -889,20 +921,33 @@ def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_ca
         q = J + (r + w) * dirs
         qs.append(q); ws.append(np.full(len(q), w)); where.append(np.full(len(q), bid))
     if not qs:
-        return {"junction_gap_max_mm": 0.0, "junction_gap_samples": 0}
+        z = np.zeros(0)
+        return np.zeros((0, 3)), z, np.zeros(0, np.int64), z
     q = np.concatenate(qs)
     wq = np.concatenate(ws)
     bq = np.concatenate(where)
-    sd = union_sdf_knn(q, lumen.p0, lumen.p1, lumen.r0, lumen.r1)
+    # exact within reach (the nearest cones by axis midpoint miss a wide vessel's cone next to a
+    # small branch's many short ones: points near or inside the wide lumen were taken for wall)
+    sd = union_sdf(q, lumen.p0, lumen.p1, lumen.r0, lumen.r1, reach=2.0 * float(wq.max()))[0]
     on_mid = sd >= wq * (1 - 0.02)
     for c_end, t_end, reach_end in open_ends:
         dq = q - c_end
         on_mid &= ~((dq @ t_end > 0.0) & (np.einsum("ij,ij->i", dq, dq) <= reach_end * reach_end))
-    q, wq, bq = q[on_mid], wq[on_mid], bq[on_mid]
-    # a clearance above the instrument radius is a gap the instrument passes: no need to look further
-    reach = 2.0 * probe
-    clear = min_capsule_clearance(q, walls.p0, walls.p1, walls.radius, reach=reach, chunk=20_000)
+    return q[on_mid], wq[on_mid], bq[on_mid], sd[on_mid]
+
+
+def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_caps, probe, open_ends=()) -> dict:
+    """Largest wall gap near junctions (:func:`_junction_samples`, then :func:`_gap_report`)."""
+    q, _, bq, _ = _junction_samples(walls, lumen, cut_segments, end_caps, open_ends)
+    clear = min_capsule_clearance(q, walls.p0, walls.p1, walls.radius, reach=2.0 * probe, chunk=20_000)
+    return _gap_report(q, bq, clear, probe)
+
+
+def _gap_report(q, bq, clear, probe) -> dict:
+    """The largest gap (twice the largest clearance of a sample, ``clear`` from
+    :func:`min_capsule_clearance` within ``2 * probe``) and where it is."""
     gap = 2.0 * np.maximum(clear, 0.0)
+    reach = 2.0 * probe
     out = {"junction_gap_samples": int(len(q))}
     if len(q) == 0:
         out["junction_gap_max_mm"] = 0.0
@@ -915,6 +960,52 @@ def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_ca
     out["junction_gap_at_mm"] = [round(float(x), 4) for x in q[i]]
     out["junction_gap_branch"] = int(bq[i])
     return out
+
+
+def _patch_gaps(q, sd, bq, wq, clear, target, max_patches):
+    """Greedy cover of the mid-surface samples whose clearance exceeds ``target``: a sphere at the
+    widest one, of its distance to the lumen union less 2 % of ``w`` (no lumen is entered), until
+    every sample is within ``target`` or ``max_patches`` spheres were placed.
+
+    Returns ``(centres (k, 3), radii (k,), branch (k,), clearance after (m,), samples left above target)``."""
+    clear = np.array(clear, float)
+    idx = np.flatnonzero(clear > target)
+    cs, rs, bs = [], [], []
+    if len(idx):
+        Q, C = q[idx], clear[idx]
+        R = np.maximum(sd[idx] - 0.02 * wq[idx], 0.0)
+        tried = np.zeros(len(idx), bool)
+        while len(cs) < max_patches:
+            live = np.flatnonzero((C > target) & ~tried)
+            if not len(live):
+                break
+            i = live[np.argmax(np.where(np.isfinite(C[live]), C[live], np.inf))]
+            tried[i] = True
+            if R[i] <= target:        # (too thin to close anything: left as it is)
+                continue
+            cs.append(Q[i]); rs.append(R[i]); bs.append(bq[idx[i]])
+            np.minimum(C, np.linalg.norm(Q - Q[i], axis=1) - R[i], out=C)
+        clear[idx] = C
+    left = int(np.count_nonzero(clear > target))
+    return (np.asarray(cs, float).reshape(-1, 3), np.asarray(rs, float), np.asarray(bs, np.int64), clear, left)
+
+
+def _with_patches(wp: WallProxies, c, rs, pb, lumen: LumenProxies) -> WallProxies:
+    """``wp`` with patch spheres appended (kind PATCH; segment: the nearest lumen proxy of the
+    sphere's branch, by the sample's branch)."""
+    seg = np.zeros(len(c), np.int64)
+    for k, (x, b) in enumerate(zip(c, pb)):
+        sel = np.flatnonzero(lumen.branch == b)
+        if len(sel):
+            d = point_segment_distance(np.repeat(x[None], len(sel), axis=0), lumen.p0[sel], lumen.p1[sel])
+            seg[k] = int(lumen.sec0[sel[int(np.argmin(d))]])
+    n = len(c)
+    return WallProxies(np.concatenate([wp.p0, c]), np.concatenate([wp.p1, c]), np.concatenate([wp.radius, rs]),
+                       np.concatenate([wp.branch, pb]), np.concatenate([wp.segment, seg]),
+                       np.concatenate([wp.ring, np.arange(n, dtype=np.int64)]),
+                       np.concatenate([wp.piece, np.zeros(n, np.int64)]),
+                       np.concatenate([wp.kind, np.full(n, PATCH, np.int64)]),
+                       np.concatenate([wp.level, np.zeros(n, np.int64)]), wp.ring_count, wp.report)
 
 
 # --------------------------------------------------------------------------- deviation

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ._geometry import quat_z_to
-from .proxies import DOME_SOURCE, DOME_TARGET, RING
+from .proxies import DOME_SOURCE, DOME_TARGET, PATCH, RING
 
 __all__ = ["build_stage", "write_stage", "validate_stage", "stage_digest"]
 
@@ -212,7 +212,7 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
                "r0": (lumen.r0, F), "r1": (lumen.r1, F)},
               purpose=UsdGeom.Tokens.guide, color=(0.25, 0.55, 0.95))
     # ---------------------------------------------------------------- wall proxies
-    tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds"}
+    tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds", PATCH: "pt"}
     wnames = [f"wall_b{int(b)}_s{int(s)}_{tag[int(k)]}{int(r)}" + (f"_l{int(lv)}" if int(k) != RING else "") + f"_p{int(pc)}"
               for b, s, k, r, lv, pc in zip(walls.branch, walls.segment, walls.kind, walls.ring, walls.level, walls.piece)]
     _capsules(stage, "/World/Vessel/Walls", wnames, walls.p0 * MM, walls.p1 * MM, walls.radius * MM,

@@ -255,3 +255,66 @@ def test_bad_parameters_raise_input_errors():
         wall_proxies(sec, g, lumen_proxies(sec), thinnest_instrument_mm=0)
     with pytest.raises(InputError, match="sections"):
         lumen_proxies({})
+
+
+def _arch_with_a_small_branch():
+    """A 12 mm vessel (an aortic arch's size) with a 3 mm branch leaving it at 50 degrees."""
+    from recon.graph import VascularGraph
+
+    g = VascularGraph()
+    a, j, b = (g.add_node(p) for p in ([0, 0, 0], [60, 0, 0], [120, 0, 0]))
+    t = math.radians(50.0)
+    e = g.add_node([60 + 40 * math.cos(t), 40 * math.sin(t), 0.0])
+    g.add_branch(a, j, np.linspace([0, 0, 0], [60, 0, 0], 31), 12.0)
+    g.add_branch(j, b, np.linspace([60, 0, 0], [120, 0, 0], 31), 12.0)
+    g.add_branch(j, e, np.linspace([60, 0, 0], [60 + 40 * math.cos(t), 40 * math.sin(t), 0], 41), 3.0)
+    return g.validate()
+
+
+def test_gap_samples_next_to_a_wide_vessel_are_outside_every_lumen():
+    """Where a small branch leaves a wide vessel, the mid-surface samples of the gap measure are
+    outside the lumen union (exactly: the nearest cones by axis midpoint, all the small branch's,
+    once took points deep inside the wide lumen for wall and reported a false gap wider than the
+    wire, 4.5 mm on a reconstructed aortic arch)."""
+    from scenes._geometry import union_sdf
+    from scenes.proxies import _junction_samples
+
+    g = _arch_with_a_small_branch()
+    sec = centerline_sections(g)
+    lp = lumen_proxies(sec)
+    wp = wall_proxies(sec, g, lp, thinnest_instrument_mm=0.889, params=ProxyParams(patch_clearance_frac=None))
+    assert wp.report["gap_below_instrument"] and wp.report["gap_max_mm"] < 0.5 * 0.889
+    near = {(int(b), int(k)) for b, k in zip(lp.branch, lp.sec0)}
+    q, wq, _, sq = _junction_samples(wp, lp, near, [])
+    exact = union_sdf(q, lp.p0, lp.p1, lp.r0, lp.r1, reach=50.0)[0]
+    assert len(q) > 1000
+    np.testing.assert_allclose(np.minimum(sq, 50.0), exact, atol=1e-9)
+    assert np.all(exact >= 0.98 * wq - 1e-9)
+
+
+def test_patch_spheres_close_a_junction_gap():
+    """Thin wall capsules and one-capsule domes leave a Y's junction a gap wider than the patch
+    target (a quarter of a 0.014" wire's radius of clearance); patch spheres close it, reach into no
+    lumen and leave the entrances open; every other wall capsule is the unpatched one."""
+    from scenes._geometry import union_sdf
+
+    g = y_bifurcation()
+    sec = centerline_sections(g)
+    lp = lumen_proxies(sec)
+    kw = dict(wall_radius_frac=0.25, dome_segments=1)
+    bare = wall_proxies(sec, g, lp, thinnest_instrument_mm=INSTR, params=ProxyParams(patch_clearance_frac=None, **kw))
+    wp = wall_proxies(sec, g, lp, thinnest_instrument_mm=INSTR, params=ProxyParams(**kw))
+    target_gap = 2 * 0.25 * 0.5 * INSTR
+    assert bare.report["gap_max_mm"] > target_gap
+    rep = wp.report
+    assert rep["patch_spheres"] > 0 and rep["patch_gaps_left"] == 0 and rep["count"] == len(wp)
+    assert rep["gap_max_mm"] <= target_gap + 1e-12 and rep["gap_below_instrument"]
+    patch = wp.kind == 3
+    assert np.count_nonzero(patch) == rep["patch_spheres"]
+    np.testing.assert_array_equal(wp.p0[patch], wp.p1[patch])
+    sd = union_sdf(wp.p0[patch], lp.p0, lp.p1, lp.r0, lp.r1, reach=50.0)[0]
+    assert np.all(sd >= wp.radius[patch] - 1e-9)          # no patch reaches into a lumen
+    for k in ("p0", "p1", "radius", "branch", "kind"):
+        np.testing.assert_array_equal(getattr(wp, k)[~patch], getattr(bare, k))
+    step = float(np.max(np.linalg.norm(wp.p1 - wp.p0, axis=1))) / 40
+    assert _max_penetration_into_other_lumens(wp, lp) <= step
