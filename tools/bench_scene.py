@@ -12,18 +12,28 @@ Measured, interleaved (ours, CathSim, ours, ...) so machine load hits both alike
   (wall clock and CPU time of ``mj_step`` only; best and median of ``--repeats``), with the mean
   contact count, the tip travel and the deepest wall contact (an untimed second run);
 * ``--levers``: the same for every option override in ``LEVERS`` (solver, iterations, cone,
-  integrator, islands, Jacobian, noslip, contacts off), applied to both scenes alike.
+  integrator, islands, Jacobian, noslip, contacts off), applied to both scenes alike;
+* ``--tip-rolls``: the same push with the wire's mount turned about its axis so that the shaped
+  tip's bend (at rest) points down (with gravity), up and to either side, in both scenes alike;
+  the default mounts differ (ours bends down in the vmtk aorta, CathSim's up), and where the bend
+  points decides how often the tip drags on the wall;
+* ``--same-vessel``: one vessel walled both ways. CathSim's phantom goes through our own chain
+  (``tools/cathsim_phantom.py``: its lumen as a CTA-like scan, ``recon.reconstruct``, our
+  scene), and CathSim's hull scene gets its wire where our scene mounts it; both pushed as
+  above, default roll and the four tip directions. The main comparison is two different
+  vessels (a patient's abdominal aorta, 6-7.6 mm radius, against the phantom's 12-15 mm arch).
 
 CathSim's wire goes where CathSim's own guidewire starts (origin, along +y, tip 15 mm in).
 
     python tools/bench_scene.py [--steps 3000] [--repeats 3] [--wire 0.035] [--levers [--lever-steps 2000]
-                                [--lever-repeats 2]] [--json out.json]
+                                [--lever-repeats 2]] [--tip-rolls] [--same-vessel] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import tempfile
@@ -189,6 +199,136 @@ def levers(rows: dict, steps: int, repeats: int) -> list[dict]:
     return out
 
 
+TIP_DIRECTIONS = ("down", "up", "side+", "side-")
+
+
+def tip_bend(xml: Path) -> tuple:
+    """The wire's shaft axis and the unit direction its shaped tip bends to at rest (world frame),
+    and gravity's unit vector: ``(axis, bend, g)``."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(xml))
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos_spring
+    mujoco.mj_forward(m, d)
+    segs = [i for i in range(m.nbody) if (m.body(i).name or "").startswith("wire/wire_seg")]
+    P = d.xpos[segs]
+    n = len(P)
+    axis = P[n // 2] - P[n // 2 - n // 8]
+    axis /= np.linalg.norm(axis)
+    lat = d.site_xpos[m.site("wire/wire_tip").id] - P[3 * n // 4]
+    lat -= (lat @ axis) * axis
+    g = np.asarray(m.opt.gravity, float)
+    return axis, lat / np.linalg.norm(lat), g / max(np.linalg.norm(g), 1e-300)
+
+
+def rolled(xml: Path, direction: str) -> Path:
+    """``xml`` with its ``wire_mount`` frame turned about the wire's axis so that the tip bends
+    ``direction`` (``TIP_DIRECTIONS``: with gravity, against it, or across it either way)."""
+    import re
+
+    axis, bend, g = tip_bend(xml)
+    down = g - (g @ axis) * axis
+    down /= np.linalg.norm(down)
+    side = np.cross(axis, down)
+    want = {"down": down, "up": -down, "side+": side, "side-": -side}[direction]
+    th = math.atan2(float(np.cross(bend, want) @ axis), float(bend @ want))
+    txt = xml.read_text()
+    mt = re.search(r'(<frame name="wire_mount"[^>]*?quat=")([^"]+)(")', txt)
+    if mt is None:
+        raise SystemExit(f"bench_scene: {xml} has no wire_mount frame with a quat")
+    q = np.array([float(v) for v in mt.group(2).split()])
+    # the mount's z axis is the wire's axis: a turn about local z by th
+    c, s_ = math.cos(th / 2), math.sin(th / 2)
+    w1, x1, y1, z1 = q
+    q2 = [w1 * c - z1 * s_, x1 * c + y1 * s_, y1 * c - x1 * s_, z1 * c + w1 * s_]
+    path = xml.parent / f"{xml.stem}_tip_{direction}.xml"      # (beside it: relative asset paths)
+    path.write_text(txt[:mt.start(2)] + " ".join(f"{v:.12g}" for v in q2) + txt[mt.end(2):])
+    return path
+
+
+def tip_rolls(rows: dict, steps: int, repeats: int, label: str = "") -> dict:
+    """Steps per CPU second of both scenes with the tip bent each way of ``TIP_DIRECTIONS``
+    (median of ``repeats``, interleaved), and over all four (total steps / total CPU seconds)."""
+    res = {"directions": {}}
+    tot = {k: [0, 0.0] for k in rows}
+    for direction in TIP_DIRECTIONS:
+        xs = {k: rolled(r["xml"], direction) for k, r in rows.items()}
+        for k, x in xs.items():       # the turn did what it says
+            axis, bend, g = tip_bend(x)
+            dn = g - (g @ axis) * axis
+            dn /= np.linalg.norm(dn)
+            want = {"down": dn, "up": -dn, "side+": np.cross(axis, dn), "side-": -np.cross(axis, dn)}[direction]
+            assert bend @ want > 0.999, (k, direction, bend @ want)
+        runs = {k: [] for k in rows}
+        for _ in range(repeats):
+            for k, x in xs.items():
+                runs[k].append(push_rate(x, steps))
+        row = {}
+        for k, v in runs.items():
+            row[k] = {"steps_per_cpu_s": round(statistics.median(x["cps"] for x in v), 1),
+                      "mean_contacts": round(statistics.mean(x["ncon"] for x in v), 2),
+                      "steps_with_contact": round(statistics.mean(x["contact_steps"] for x in v), 3),
+                      "tip_travel_mm": round(statistics.mean(x["travel"] for x in v), 2),
+                      "deepest_contact_mm": round(min(x["deepest_mm"] for x in v), 3)}
+            tot[k][0] += steps * len(v)
+            tot[k][1] += sum(steps / x["cps"] for x in v)
+        row["ratio_cpu"] = round(row["ours"]["steps_per_cpu_s"] / row["cathsim"]["steps_per_cpu_s"], 3)
+        res["directions"][direction] = row
+        o, c = row["ours"], row["cathsim"]
+        print(f"{label}tip bent {direction:6s} ours {o['steps_per_cpu_s']:7.1f} /cpu-s ({o['mean_contacts']:4.2f} con, "
+              f"{o['steps_with_contact']:.3f} with)   CathSim {c['steps_per_cpu_s']:7.1f} ({c['mean_contacts']:4.2f} con, "
+              f"{c['steps_with_contact']:.3f} with)   ratio {row['ratio_cpu']:.3f}", flush=True)
+    res["all"] = {k: round(n / cpu, 1) for k, (n, cpu) in tot.items()}
+    res["ratio_all"] = round(res["all"]["ours"] / res["all"]["cathsim"], 3)
+    print(f"{label}all four: ours {res['all']['ours']:.1f}, CathSim {res['all']['cathsim']:.1f} steps per CPU second, "
+          f"ratio {res['ratio_all']:.3f}", flush=True)
+    return res
+
+
+def same_vessel(tmp: Path, wire, options, steps: int, repeats: int) -> dict:
+    """Our scene of CathSim's phantom (reconstructed) against CathSim's hulls, the wire mounted
+    alike (our scene's ``wire_mount``); default roll and ``TIP_DIRECTIONS``."""
+    import re
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from cathsim_phantom import build_phantom_scene
+
+    t0 = time.perf_counter()
+    ours = build_phantom_scene(tmp / "phantom", wire, options)
+    build_s = time.perf_counter() - t0
+    cath = build_cathsim(tmp / "phantom", wire, options)
+    mount = re.search(r'<frame name="wire_mount"[^>]*>', ours.read_text()).group(0)
+    txt = cath.read_text()
+    cath2 = cath.parent / "low_tort_our_mount.xml"
+    cath2.write_text(txt.replace(re.search(r'<frame name="wire_mount"[^>]*>', txt).group(0), mount))
+    rep = json.loads((ours.parent / "scene_report.json").read_text())
+    out = {"reconstruct_and_build_seconds": round(build_s, 1), "graph": rep["graph"],
+           "walls": {k: rep["walls"].get(k) for k in ("count", "gap_max_mm", "gap_below_instrument", "patch_spheres")},
+           "inlet": rep["inlet"]}
+    rows = {"ours": {"xml": ours}, "cathsim": {"xml": cath2}}
+    runs = {k: [] for k in rows}
+    for _ in range(repeats):
+        for k, r in rows.items():
+            runs[k].append(push_rate(r["xml"], steps))
+    default = {}
+    for k, v in runs.items():
+        default[k] = {"steps_per_cpu_s": round(statistics.median(x["cps"] for x in v), 1),
+                      "mean_contacts": round(statistics.mean(x["ncon"] for x in v), 2),
+                      "steps_with_contact": round(statistics.mean(x["contact_steps"] for x in v), 3),
+                      "tip_travel_mm": round(statistics.mean(x["travel"] for x in v), 2),
+                      "deepest_contact_mm": round(min(x["deepest_mm"] for x in v), 3)}
+    default["ratio_cpu"] = round(default["ours"]["steps_per_cpu_s"] / default["cathsim"]["steps_per_cpu_s"], 3)
+    out["default_roll"] = default
+    o, c = default["ours"], default["cathsim"]
+    print(f"same vessel (CathSim's phantom, reconstructed: {rep['graph']['branches']} branches, "
+          f"{rep['walls']['count']} wall capsules, gap {rep['walls']['gap_max_mm']:.3f} mm): ours "
+          f"{o['steps_per_cpu_s']:.1f} /cpu-s ({o['mean_contacts']:.2f} con), CathSim's hulls {c['steps_per_cpu_s']:.1f} "
+          f"({c['mean_contacts']:.2f} con), ratio {default['ratio_cpu']:.3f}", flush=True)
+    out["tip_rolls"] = tip_rolls(rows, steps, repeats, label="same vessel, ")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
@@ -197,6 +337,10 @@ def main(argv=None) -> int:
     ap.add_argument("--levers", action="store_true", help="also measure every option in LEVERS on both scenes")
     ap.add_argument("--lever-steps", type=int, default=2000)
     ap.add_argument("--lever-repeats", type=int, default=2)
+    ap.add_argument("--tip-rolls", action="store_true",
+                    help="also measure both scenes with the tip bent down, up and to either side")
+    ap.add_argument("--same-vessel", action="store_true",
+                    help="also compare on one vessel: our scene of CathSim's phantom (reconstructed) and its hulls")
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     a = ap.parse_args(argv)
     if not (DATA / "cathsim-low-tort" / "low_tort.xml").is_file():
@@ -226,7 +370,13 @@ def main(argv=None) -> int:
             for r in rows.values():
                 r["compile"].append(compile_seconds(r["xml"]))
                 r["runs"].append(push_rate(r["xml"], a.steps))
+        for r in rows.values():       # where each scene's own mount bends the tip: 1 down, -1 up
+            axis, bend, g = tip_bend(r["xml"])
+            dn = g - (g @ axis) * axis
+            r["tip_bend_down"] = round(float(bend @ dn / np.linalg.norm(dn)), 3)
         lever_rows = levers(rows, a.lever_steps, a.lever_repeats) if a.levers else None
+        roll_rows = tip_rolls(rows, a.steps, a.repeats) if a.tip_rolls else None
+        same = same_vessel(tmp, wire, options, a.steps, a.repeats) if a.same_vessel else None
     res = {"wire": wire.name, "segments": wire.segments, "options": asdict(options), "steps": a.steps,
            "repeats": a.repeats, "our_scene_build_seconds": round(build_s, 3)}
     if a.levers:
@@ -234,6 +384,7 @@ def main(argv=None) -> int:
     for k, r in rows.items():
         runs = r["runs"]
         res[k] = {"ngeom": int(r["ngeom"]), "nv": int(r["nv"]), "compile_s_best": round(min(r["compile"]), 4),
+                  "tip_bend_down": r["tip_bend_down"],
                   "steps_per_s_best": round(max(x["sps"] for x in runs), 1),
                   "steps_per_s_median": round(statistics.median(x["sps"] for x in runs), 1),
                   "steps_per_cpu_s_median": round(statistics.median(x["cps"] for x in runs), 1),
@@ -257,6 +408,10 @@ def main(argv=None) -> int:
     res["real_time_at_1ms_wall"] = bool(o["steps_per_s_median"] >= 1000.0)
     if lever_rows is not None:
         res["levers"] = lever_rows
+    if roll_rows is not None:
+        res["tip_rolls"] = roll_rows
+    if same is not None:
+        res["same_vessel"] = same
     print(f"{'scene':10s} {'geoms':>7s} {'nv':>5s} {'compile s':>10s} {'steps/s med':>12s} {'steps/s best':>13s} "
           f"{'steps/cpu-s':>12s} {'contacts':>9s} {'w/contact':>10s} {'iters':>6s} {'tip mm':>7s} {'deepest mm':>11s}")
     for k in ("ours", "cathsim"):
