@@ -169,7 +169,8 @@ def candidate_pairs(query_points, query_radius, prim_a, prim_b, prim_reach, *, c
 def union_sdf(points, p0, p1, r0, r1, *, reach, exclude=None, chunk=200_000):
     """Signed distance to a union of round cones, exact where it is at most ``reach`` away.
 
-    Points farther than ``reach`` from every cone get ``+inf`` (the caller asked not to care).
+    Points farther than ``reach`` (scalar or one per point) from every cone get ``+inf`` (the
+    caller asked not to care).
     ``exclude(point_index, cone_index) -> bool mask`` drops pairs (e.g. a wall's own branch).
     Returns ``(sdf (n,), nearest cone (n,) or -1)``.
     """
@@ -179,7 +180,7 @@ def union_sdf(points, p0, p1, r0, r1, *, reach, exclude=None, chunk=200_000):
     rmax = np.maximum(r0, r1)
     for lo in range(0, len(pts), chunk):
         sl = slice(lo, min(lo + chunk, len(pts)))
-        qi, pj = candidate_pairs(pts[sl], reach, p0, p1, rmax)
+        qi, pj = candidate_pairs(pts[sl], reach[sl] if np.ndim(reach) else reach, p0, p1, rmax)
         qi = qi + lo
         if exclude is not None and len(qi):
             keep = ~exclude(qi, pj)
@@ -233,6 +234,6 @@ def union_sdf_knn(points, p0, p1, r0, r1, *, k=16, chunk=100_000):
         d = round_cone_sdf(xx, p0[jj], p1[jj], r0[jj], r1[jj]).reshape(len(x), k)
         out[lo:lo + chunk] = d.min(axis=1)
     # containment: the cones whose bounds hold the point (exact, and cheap at zero reach)
-    inside, _ = union_sdf(pts, p0, p1, r0, r1, reach=0.0)
+    inside, _ = union_sdf(pts, p0, p1, r0, r1, reach=0.0, chunk=50_000)
     np.minimum(out, inside, out=out)
     return out

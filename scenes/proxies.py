@@ -31,8 +31,8 @@ Two kinds of proxy come out of the cross-sections of each branch (``s``, ``cente
   ``w`` outside the lumen union, where capsule axes live) is sampled and the largest ball there
   that touches no wall capsule is the gap (its diameter is reported and compared with the
   thinnest instrument the scene declares). Vessel ends of degree 1 (inlet, outlets) stay open.
-  Where that ball is wider than ``patch_clearance_frac`` of the instrument's radius, *patch
-  spheres* close it (:func:`_patch_gaps`): greedily, at the widest sample, a sphere of the
+  Where that ball's clearance (its radius) exceeds ``patch_clearance_frac`` of the instrument's
+  radius, *patch spheres* close it (:func:`_patch_gaps`): greedily, at the widest sample, a sphere of the
   sample's distance to the lumen union (so it reaches into no lumen and blocks no entrance),
   until every sample is within the target. At a large vessel's junction with a small one (an
   aortic arch and its supra-aortic branches) the cut parent capsules, fat as the parent, leave
@@ -108,7 +108,10 @@ class ProxyParams:
     patch_clearance_frac : float or None
         Junction gaps wider than this fraction of the thinnest instrument's diameter (a sampled
         ball of clearance above ``patch_clearance_frac * radius``) get patch spheres until none is
-        (None: no patches; the gap is only measured).
+        (None: no patches; the gap is only measured). Patches are placed with the gap measure
+        (``wall_proxies(measure_gaps=True)``, the default) and keep out of the lumen the walls are
+        built on (``scenes.build``: the lumen proxies merged by ``wall_merge_tol_frac``, with
+        the junctions' sections kept).
     max_patches : int
         Upper bound on the patch spheres of a scene (the report says if the gaps were not all closed).
     """
@@ -758,7 +761,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
     if measure_gaps:
         q, wq, bq, sq = _junction_samples(wp, lumen, pieces["cut_segments"], end_caps, open_ends)
         clear = min_capsule_clearance(q, wp.p0, wp.p1, wp.radius, reach=2.0 * probe, chunk=20_000)
-        if params.patch_clearance_frac is not None and len(q):
+        if params.patch_clearance_frac is not None:
             target = params.patch_clearance_frac * probe
             c, rs, pb, clear, left = _patch_gaps(q, sq, bq, wq, clear, target, params.max_patches)
             if len(c):
@@ -928,7 +931,7 @@ def _junction_samples(walls: WallProxies, lumen: LumenProxies, cut_segments, end
     bq = np.concatenate(where)
     # exact within reach (the nearest cones by axis midpoint miss a wide vessel's cone next to a
     # small branch's many short ones: points near or inside the wide lumen were taken for wall)
-    sd = union_sdf(q, lumen.p0, lumen.p1, lumen.r0, lumen.r1, reach=2.0 * float(wq.max()))[0]
+    sd = union_sdf(q, lumen.p0, lumen.p1, lumen.r0, lumen.r1, reach=2.0 * wq, chunk=50_000)[0]
     on_mid = sd >= wq * (1 - 0.02)
     for c_end, t_end, reach_end in open_ends:
         dq = q - c_end
@@ -965,26 +968,34 @@ def _gap_report(q, bq, clear, probe) -> dict:
 def _patch_gaps(q, sd, bq, wq, clear, target, max_patches):
     """Greedy cover of the mid-surface samples whose clearance exceeds ``target``: a sphere at the
     widest one, of its distance to the lumen union less 2 % of ``w`` (no lumen is entered), until
-    every sample is within ``target`` or ``max_patches`` spheres were placed.
+    every sample is within ``target`` or ``max_patches`` spheres were placed (each sample is tried
+    once; one too close to the lumen to hold a sphere wider than ``target`` is left as it is).
 
     Returns ``(centres (k, 3), radii (k,), branch (k,), clearance after (m,), samples left above target)``."""
+    from scipy.spatial import cKDTree
+
     clear = np.array(clear, float)
     idx = np.flatnonzero(clear > target)
     cs, rs, bs = [], [], []
     if len(idx):
         Q, C = q[idx], clear[idx]
-        R = np.maximum(sd[idx] - 0.02 * wq[idx], 0.0)
+        R = np.maximum(np.where(np.isfinite(sd[idx]), sd[idx], 0.0) - 0.02 * wq[idx], 0.0)
+        tree = cKDTree(Q)
         tried = np.zeros(len(idx), bool)
         while len(cs) < max_patches:
             live = np.flatnonzero((C > target) & ~tried)
             if not len(live):
                 break
-            i = live[np.argmax(np.where(np.isfinite(C[live]), C[live], np.inf))]
+            i = live[np.argmax(C[live])]
             tried[i] = True
-            if R[i] <= target:        # (too thin to close anything: left as it is)
+            if R[i] <= target:
                 continue
             cs.append(Q[i]); rs.append(R[i]); bs.append(bq[idx[i]])
-            np.minimum(C, np.linalg.norm(Q - Q[i], axis=1) - R[i], out=C)
+            # only samples within the sphere's reach change (clearance <= its distance - R)
+            near = np.asarray(tree.query_ball_point(Q[i], R[i] + max(target, float(np.max(np.where(
+                np.isfinite(C[live]), C[live], 0.0))))), np.int64)
+            if len(near):
+                np.minimum.at(C, near, np.linalg.norm(Q[near] - Q[i], axis=1) - R[i])
         clear[idx] = C
     left = int(np.count_nonzero(clear > target))
     return (np.asarray(cs, float).reshape(-1, 3), np.asarray(rs, float), np.asarray(bs, np.int64), clear, left)

@@ -655,6 +655,44 @@ def test_a_rejected_step_is_taken_again_from_its_start(tube):
     mon.detach()
 
 
+def test_a_step_is_never_taken_back_past_a_mode_switch_or_a_new_pose(tube):
+    """The last query step's start is a valid place to go back to only while the data are where
+    that step left them: after native steps, a reset or a new pose, a bad configuration is kept
+    (and reported) rather than the run rewound."""
+    pp = PenaltyParams(reject_penetration_frac=1e-9)
+    model, data, mon = _pressed_wire(tube, penalty=pp)
+    base = int(mon.chain.bodies[0])
+    model.body_pos[base] -= (2.0 - mon.chain.radius_mm + 0.2) * 1e-3 * np.array([0.0, 1.0, 0.0])  # centred
+    for _ in range(3):
+        mon.step()
+    mon.set_mode("native")
+    for _ in range(50):
+        mon.step()
+    mon.set_mode("query")
+    model.body_pos[base] += (2.0 - mon.chain.radius_mm + 0.2) * 1e-3 * np.array([0.0, 1.0, 0.0])  # into the wall
+    rejected = mon.refine["rejected_steps"]
+    wc = mon.step()
+    assert mon.refine["rejected_steps"] == rejected
+    h = float(model.opt.timestep)
+    assert wc.step == 54 and mon.steps == 54 and wc.time_s == pytest.approx(53 * h, abs=1e-12)
+    assert data.time == pytest.approx(54 * h, abs=1e-12) and wc.max_penetration_mm > 0.1
+    # the same in a user loop: a new pose between two query steps
+    model2, data2, mon2 = _pressed_wire(tube, penalty=pp)
+    model2.body_pos[base] -= (2.0 - mon2.chain.radius_mm + 0.2) * 1e-3 * np.array([0.0, 1.0, 0.0])
+    for _ in range(5):
+        mon2.step()
+    data2.qpos[:] = 0.0
+    model2.body_pos[base] += (2.0 - mon2.chain.radius_mm + 0.2) * 1e-3 * np.array([0.0, 1.0, 0.0])
+    data2.qvel[:] = 0.0
+    data2.qpos[0] = data2.qpos[0] + 1e-6        # a state the last step did not leave
+    rejected = mon2.refine["rejected_steps"]
+    wc2 = mon2.step()
+    assert mon2.refine["rejected_steps"] == rejected and wc2.max_penetration_mm > 0.1
+    assert wc2.step == 6 and data2.time == pytest.approx(6 * h, abs=1e-12)
+    mon.detach()
+    mon2.detach()
+
+
 def test_step_rejection_off_is_the_plain_step(yscene):
     """``max_halvings=0`` takes no sub-steps; a run that never exceeds the threshold is the same
     with rejection on."""

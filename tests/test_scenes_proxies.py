@@ -318,3 +318,11 @@ def test_patch_spheres_close_a_junction_gap():
         np.testing.assert_array_equal(getattr(wp, k)[~patch], getattr(bare, k))
     step = float(np.max(np.linalg.norm(wp.p1 - wp.p0, axis=1))) / 40
     assert _max_penetration_into_other_lumens(wp, lp) <= step
+    # measured afresh on the final walls, every segment's mid-surface sampled: no gap left
+    from scenes._geometry import min_capsule_clearance
+    from scenes.proxies import _junction_samples
+
+    near = {(int(b), int(k)) for b, k in zip(lp.branch, lp.sec0)}
+    q, _, _, _ = _junction_samples(wp, lp, near, [])
+    clear = min_capsule_clearance(q, wp.p0, wp.p1, wp.radius, reach=INSTR, chunk=20_000)
+    assert len(q) > 1000 and 2 * np.max(np.maximum(clear, 0)) <= target_gap + 1e-9

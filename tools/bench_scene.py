@@ -259,7 +259,8 @@ def tip_rolls(rows: dict, steps: int, repeats: int, label: str = "") -> dict:
             dn = g - (g @ axis) * axis
             dn /= np.linalg.norm(dn)
             want = {"down": dn, "up": -dn, "side+": np.cross(axis, dn), "side-": -np.cross(axis, dn)}[direction]
-            assert bend @ want > 0.999, (k, direction, bend @ want)
+            if not bend @ want > 0.999:
+                raise SystemExit(f"bench_scene: turning {k}'s mount left its tip bent {bend @ want:.3f} along {direction}")
         runs = {k: [] for k in rows}
         for _ in range(repeats):
             for k, x in xs.items():

@@ -158,15 +158,26 @@ class PenaltyParams:
         constrained by the wall where their free motion takes them (a second query of those points),
         linearised there, rather than by the wall nearest to where they start.
     max_halvings : int
-        Step rejection: when a step leaves a wire point escaped or deeper in the wall than
-        ``reject_penetration_frac`` of the wire radius (and the step before it did not), the step is
-        taken again from its start state in 2, 4, ... sub-steps of half, a quarter, ... of the
-        model's timestep, at most this many halvings (0: off). The finer step is kept for
-        ``refine_hold_steps`` steps, then coarsened one level at a time. The answers of the
-        configurations inside a refined step are not returned (:attr:`CollisionMonitor.refine`
-        counts them and their deepest penetration).
+        Step rejection (:meth:`CollisionMonitor.step` in query mode; not :class:`MonitorBatch`,
+        not :meth:`CollisionMonitor.update`): when a step leaves a wire point escaped or deeper in
+        the wall than ``reject_penetration_frac`` of the wire radius (and the step before it did
+        not), the step is taken again from its start state (MuJoCo's integration state with that
+        step's controls and applied forces, the constraint forces, the monitor's own state) in 2,
+        4, ... sub-steps of half, a quarter, ... of the model's timestep, at most this many
+        halvings (0: off); so are steps whose inner configurations go that deep. A step's end is
+        judged when the next step queries it: whatever reads ``data`` between two calls (a saved
+        frame, a controller) may see a state that the next call takes back, and the last step of a
+        run is not judged. Model fields the caller changes between steps (gravity, spring rest
+        angles) are not taken back. The output returned for a step taken back stays as it was
+        (the start configuration is the same; its applied forces are the first attempt's).
+        :attr:`CollisionMonitor.refine` counts the rejections, the refined steps and the deepest
+        penetration of the configurations inside refined steps (not in the outputs). The model's
+        timestep is read when the monitor is made, and set back after each step.
     reject_penetration_frac : float
+        The penetration (fraction of the wire radius) beyond which a step is taken again. A wire
+        resting steadily deeper is not: only a step that made it so.
     refine_hold_steps : int
+        Steps kept at a refined level before coarsening by one level.
     """
 
     stiffness_n_per_m: float = 1.0e5
@@ -491,8 +502,15 @@ class CollisionMonitor:
         self._kerns = {}
         self._state_spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
         nstate = mujoco.mj_stateSize(model, self._state_spec)
-        self._snaps = [dict(state=np.zeros(nstate), ok=None) for _ in range(2)]
+        self._snaps = [dict(state=np.zeros(nstate), ok=None, level=0) for _ in range(2)]
         self._snap_i = 0
+        # the physics state a step of _adaptive_step left: the last snapshot is the start of the
+        # step before only while the data still hold it (a reset, a new pose or steps outside
+        # the monitor make it stale)
+        self._phys_spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        self._end_phys = np.zeros(mujoco.mj_stateSize(model, self._phys_spec))
+        self._now_phys = np.zeros_like(self._end_phys)
+        self._end_valid = False
         self.refine = {"rejected_steps": 0, "refined_steps": 0, "substeps": 0,
                        "substep_max_penetration_mm": 0.0, "max_level": 0}
 
@@ -568,6 +586,7 @@ class CollisionMonitor:
 
         if mode not in MODES:
             raise InputError(f"mode={mode!r}: expected one of {list(MODES)}")
+        self._reset_refinement()
         m = self.model
         ct, ca, flags = self._orig
         if mode == "native":
@@ -792,6 +811,7 @@ class CollisionMonitor:
             if self.mode == "query" and self.penalty.max_halvings > 0:
                 out = self._adaptive_step()
             else:
+                self._forget_snapshots()
                 out = self._finish_half(self._query_half())
         return out
 
@@ -859,21 +879,36 @@ class CollisionMonitor:
         self._calibrated = False
         self.refine["max_level"] = max(self.refine["max_level"], level)
 
+    def _forget_snapshots(self) -> None:
+        for snap in self._snaps:
+            snap["ok"] = None
+        self._end_valid = False
+
+    def _reset_refinement(self) -> None:
+        """Back to the model's own timestep, no step to take again (a mode switch, a user loop)."""
+        self._forget_snapshots()
+        if getattr(self, "_level", 0):
+            self._set_level(0)
+        self._hold = 0
+
     def _snapshot(self, snap) -> None:
-        """The start state of a step: MuJoCo's integration state (with this step's inputs) and the
-        monitor's own."""
+        """The start state of a step: MuJoCo's integration state (with this step's inputs), the
+        constraint forces the free velocities use, the level it runs at and the monitor's own."""
         import mujoco
 
         d = self.data
+        snap["ok"] = None
         mujoco.mj_getState(self.model, d, snap["state"], self._state_spec)
         snap.update(mine=self._mine.copy(), qmine=self._qmine.copy(), active=self._active.copy(),
                     was_active=self._was_active.copy(), since_cal=self._since_cal, steps=self.steps,
-                    ctrl=d.ctrl.copy(), xfrc=d.xfrc_applied.copy(), user_q=d.qfrc_applied - self._mine)
+                    ctrl=d.ctrl.copy(), xfrc=d.xfrc_applied.copy(), user_q=d.qfrc_applied - self._mine,
+                    qfrc_constraint=d.qfrc_constraint.copy(), level=self._level)
 
     def _restore(self, snap) -> None:
         import mujoco
 
         mujoco.mj_setState(self.model, self.data, snap["state"], self._state_spec)
+        self.data.qfrc_constraint[:] = snap["qfrc_constraint"]
         self._mine[:] = snap["mine"]
         self._qmine[:] = snap["qmine"]
         self._active[:] = snap["active"]          # (in place: the kernels read it zero-copy)
@@ -910,10 +945,12 @@ class CollisionMonitor:
         """Take the step that started at ``snap`` again at the next finer level, and finer while its
         inner configurations go bad (up to ``max_halvings``); returns its first sub-step's output."""
         pp = self.penalty
+        level = snap["level"]
         while True:
             self.refine["rejected_steps"] += 1
             self._restore(snap)
-            self._set_level(self._level + 1)
+            level += 1
+            self._set_level(level)
             self._hold = pp.refine_hold_steps
             self.model.opt.timestep = self.h
             self._inputs_of(snap)
@@ -923,17 +960,27 @@ class CollisionMonitor:
                 return out
 
     def _adaptive_step(self) -> "WallContacts":
+        import mujoco
+
         pp = self.penalty
         try:
             cur, prev = self._snaps[self._snap_i], self._snaps[self._snap_i ^ 1]
             self._snap_i ^= 1
+            if self._end_valid:          # the data must still be where the last step left them
+                mujoco.mj_getState(self.model, self.data, self._now_phys, self._phys_spec)
+                if not np.array_equal(self._now_phys, self._end_phys):
+                    prev["ok"] = None
+            else:
+                prev["ok"] = None
+            self._end_valid = False
             self.model.opt.timestep = self.h
             self._snapshot(cur)
             pre = self._query_half()
             bad = self._bad(pre)
             # the step's start is bad and the last step made it: that step again, finer
-            while bad and prev["ok"] and self._level < pp.max_halvings:
+            while bad and prev["ok"] and prev["level"] < pp.max_halvings:
                 self._redo(prev)
+                prev["level"] = self._level       # (a further rejection goes finer still)
                 self._inputs_of(cur)
                 self._snapshot(cur)
                 pre = self._query_half()
@@ -950,6 +997,8 @@ class CollisionMonitor:
                 if self._hold <= 0:
                     self._set_level(self._level - 1)
                     self._hold = pp.refine_hold_steps
+            mujoco.mj_getState(self.model, self.data, self._end_phys, self._phys_spec)
+            self._end_valid = True
             return out
         finally:
             self.model.opt.timestep = self._h0
@@ -959,6 +1008,7 @@ class CollisionMonitor:
         next step, return the output. ``refresh=False`` uses the poses MuJoCo left (one step old)."""
         import mujoco
 
+        self._reset_refinement()
         if refresh:
             mujoco.mj_kinematics(self.model, self.data)
             mujoco.mj_comPos(self.model, self.data)
