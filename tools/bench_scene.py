@@ -247,6 +247,20 @@ def rolled(xml: Path, direction: str) -> Path:
     return path
 
 
+def _summary(runs: dict) -> dict:
+    """Per scene, the median CPU rate and the mean contact figures of its ``push_rate`` runs, and
+    the ratio ours / CathSim."""
+    row = {}
+    for k, v in runs.items():
+        row[k] = {"steps_per_cpu_s": round(statistics.median(x["cps"] for x in v), 1),
+                  "mean_contacts": round(statistics.mean(x["ncon"] for x in v), 2),
+                  "steps_with_contact": round(statistics.mean(x["contact_steps"] for x in v), 3),
+                  "tip_travel_mm": round(statistics.mean(x["travel"] for x in v), 2),
+                  "deepest_contact_mm": round(min(x["deepest_mm"] for x in v), 3)}
+    row["ratio_cpu"] = round(row["ours"]["steps_per_cpu_s"] / row["cathsim"]["steps_per_cpu_s"], 3)
+    return row
+
+
 def tip_rolls(rows: dict, steps: int, repeats: int, label: str = "") -> dict:
     """Steps per CPU second of both scenes with the tip bent each way of ``TIP_DIRECTIONS``
     (median of ``repeats``, interleaved), and over all four (total steps / total CPU seconds)."""
@@ -265,16 +279,10 @@ def tip_rolls(rows: dict, steps: int, repeats: int, label: str = "") -> dict:
         for _ in range(repeats):
             for k, x in xs.items():
                 runs[k].append(push_rate(x, steps))
-        row = {}
+        row = _summary(runs)
         for k, v in runs.items():
-            row[k] = {"steps_per_cpu_s": round(statistics.median(x["cps"] for x in v), 1),
-                      "mean_contacts": round(statistics.mean(x["ncon"] for x in v), 2),
-                      "steps_with_contact": round(statistics.mean(x["contact_steps"] for x in v), 3),
-                      "tip_travel_mm": round(statistics.mean(x["travel"] for x in v), 2),
-                      "deepest_contact_mm": round(min(x["deepest_mm"] for x in v), 3)}
             tot[k][0] += steps * len(v)
             tot[k][1] += sum(steps / x["cps"] for x in v)
-        row["ratio_cpu"] = round(row["ours"]["steps_per_cpu_s"] / row["cathsim"]["steps_per_cpu_s"], 3)
         res["directions"][direction] = row
         o, c = row["ours"], row["cathsim"]
         print(f"{label}tip bent {direction:6s} ours {o['steps_per_cpu_s']:7.1f} /cpu-s ({o['mean_contacts']:4.2f} con, "
@@ -312,14 +320,7 @@ def same_vessel(tmp: Path, wire, options, steps: int, repeats: int) -> dict:
     for _ in range(repeats):
         for k, r in rows.items():
             runs[k].append(push_rate(r["xml"], steps))
-    default = {}
-    for k, v in runs.items():
-        default[k] = {"steps_per_cpu_s": round(statistics.median(x["cps"] for x in v), 1),
-                      "mean_contacts": round(statistics.mean(x["ncon"] for x in v), 2),
-                      "steps_with_contact": round(statistics.mean(x["contact_steps"] for x in v), 3),
-                      "tip_travel_mm": round(statistics.mean(x["travel"] for x in v), 2),
-                      "deepest_contact_mm": round(min(x["deepest_mm"] for x in v), 3)}
-    default["ratio_cpu"] = round(default["ours"]["steps_per_cpu_s"] / default["cathsim"]["steps_per_cpu_s"], 3)
+    default = _summary(runs)
     out["default_roll"] = default
     o, c = default["ours"], default["cathsim"]
     print(f"same vessel (CathSim's phantom, reconstructed: {rep['graph']['branches']} branches, "
