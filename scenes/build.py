@@ -244,7 +244,9 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
         mujoco.mj_saveModel(model, str(out / "scene.mjb"), None)
         report["files"]["mjb"] = "scene.mjb"
         if wp is not None:
-            pc = push_check(model, lumen, inlet, wp, steps=params.push_steps, speed_m_s=params.push_speed_m_s)
+            outlets = [(e["point"], e["tangent"], e["radius"]) for n, e in ends.items() if n != inlet.node]
+            pc = push_check(model, lumen, inlet, wp, steps=params.push_steps, speed_m_s=params.push_speed_m_s,
+                            outlets=outlets)
             report["push"] = pc
         if "png" in formats:
             from .render import render_png
@@ -314,11 +316,14 @@ def wire_points_mm(model, data, prefix="wire/"):
 
 
 def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, speed_m_s=0.02,
-               check_every=20) -> dict:
+               check_every=20, outlets=()) -> dict:
     """Push the wire from the inlet and check that it stays in the lumen (plain MuJoCo).
 
     Every ``check_every`` steps the wire's axis points past the inlet plane are tested against
     the lumen proxy union (signed distance, mm), those before it against the sheath cylinder.
+    ``outlets``: (centre, outward tangent, radius) of the open vessel ends the wire may leave by
+    (mm): points past such an end's plane within two radii of its axis have left through it and
+    are not tested (``outside_through_outlet`` says whether any did).
     Returns steps/s (wall clock of the stepping alone), tip advance, the largest excursion of an
     axis point beyond the lumen (mm; in the sheath: beyond the inlet radius) and whether, in the
     vessel, it stayed within one wire radius of the lumen.
@@ -337,6 +342,7 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
     tip0 = data.site_xpos[model.site("wire/wire_tip").id].copy()
     elapsed = 0.0
     stable = True
+    left = False
     done = 0
     for k in range(0, steps, check_every):
         n = min(check_every, steps - k)
@@ -352,13 +358,20 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
         ax = (pts - p_in) @ t
         radial = np.linalg.norm((pts - p_in) - ax[:, None] * t, axis=1)
         # the sheath: before the inlet plane and near its axis (a vessel may curve back behind it)
-        inside = ~((ax <= 0) & (radial <= 3.0 * inlet.radius))
+        sheath = (ax <= 0) & (radial <= 3.0 * inlet.radius)
+        inside = ~sheath
+        for c_o, t_o, r_o in outlets:        # out through an open end: not in the vessel any more
+            d_o = pts - np.asarray(c_o, float)
+            a_o = d_o @ np.asarray(t_o, float)
+            past = (a_o > 0) & (np.linalg.norm(d_o - a_o[:, None] * np.asarray(t_o, float), axis=1) <= 2.0 * r_o)
+            left |= bool(np.any(past & inside))
+            inside &= ~past
         if np.any(inside):
             sd = lumen.sdf(pts[inside], reach=4 * rmax)
             sd[~np.isfinite(sd)] = 4 * rmax
             worst = max(worst, float(sd.max()))
-        if np.any(~inside):
-            worst_sheath = max(worst_sheath, float((radial[~inside] - inlet.radius).max()))
+        if np.any(sheath):
+            worst_sheath = max(worst_sheath, float((radial[sheath] - inlet.radius).max()))
     tip1 = data.site_xpos[model.site("wire/wire_tip").id]
     rad = 0.5 * wire.outer_diameter_mm
     return {"steps": done, "steps_per_second": round(done / max(elapsed, 1e-9), 1),
@@ -366,4 +379,5 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
             "push_speed_m_s": speed_m_s, "tip_advance_mm": round(float((tip1 - tip0) @ t) * 1e3, 3),
             "tip_travel_mm": round(float(np.linalg.norm(tip1 - tip0)) * 1e3, 3),
             "max_excursion_mm": round(worst, 4), "max_excursion_sheath_mm": round(worst_sheath, 4),
-            "stable": stable, "inside": bool(stable and worst <= rad), "tolerance_mm": rad}
+            "stable": stable, "inside": bool(stable and worst <= rad), "tolerance_mm": rad,
+            "outside_through_outlet": left}

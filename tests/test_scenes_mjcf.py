@@ -104,6 +104,23 @@ def test_pushed_wire_stays_in_the_lumen(make, wire, tmp_path):
     assert p["inside"]
 
 
+def test_a_wire_leaving_through_the_outlet_is_not_an_escape(shared_data, tmp_path):
+    """BraVa's toy tube (20 mm, radius 1.25 mm): a 1 s push at 20 mm/s takes the 0.014" wire's
+    tip out of the tube's far end. Past the outlet's end plane it is outside the lumen union by
+    more than its radius, and the push check once called that an escape; it left through the
+    opening. (Points before the end plane, or farther than two radii from its axis, are still
+    tested against the lumen.)"""
+    from recon.graph_io import read_graph
+
+    g = read_graph(shared_data / "brava" / "straight_tube.swc")
+    rep = build_scene(g, mesh_graph(g, levels=2), tmp_path, formats=("mjcf",), wire="0.014",
+                      params=SceneParams(push_steps=1000, push_speed_m_s=0.02))
+    p = rep["push"]
+    end = max(float(np.asarray(b.points)[:, 0].max()) for b in g.branches.values())
+    assert p["tip_advance_mm"] > end - 2.0 + 0.5          # the tip is past the far end (inserted 2 mm)
+    assert p["outside_through_outlet"] and p["inside"] and p["max_excursion_mm"] <= p["tolerance_mm"]
+
+
 def test_wall_contacts_take_the_scene_contact_parameters(y_scene):
     """The walls outrank the wire (geom priority): a wall contact has the solref/solimp the
     options set, not their average with the wire geoms' MuJoCo defaults (a softer contact)."""
