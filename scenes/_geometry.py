@@ -214,11 +214,13 @@ def min_capsule_clearance(points, a, b, radius, *, reach, chunk=200_000):
 
 
 def union_sdf_knn(points, p0, p1, r0, r1, *, k=16, chunk=100_000):
-    """Signed distance to a union of round cones over the ``k`` cones with the nearest axis
-    midpoints, corrected by every cone the point is inside (a fast form of :func:`union_sdf` for
-    points near the union). The nearest midpoints alone miss a wide cone whose axis is far away
-    from a point inside it next to a narrow branch's many short cones (an aortic arch and its
-    supra-aortic branches): such a point was taken as outside the union."""
+    """Signed distance to a union of round cones, exact: a first answer over the ``k`` cones with
+    the nearest axis midpoints, then every cone that holds the point (inside) or whose surface is
+    nearer than that answer (outside; the answer bounds the search, so it costs little where the
+    first answer is small). The nearest midpoints alone miss a wide cone next to a narrow branch's
+    many short cones (an aortic arch and its supra-aortic branches): points inside the wide cone
+    were taken as outside the union, points outside it as farther than they are (8.3 mm instead
+    of 3.8 mm on a reconstructed MRA aorta)."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points, float).reshape(-1, 3)
@@ -233,7 +235,7 @@ def union_sdf_knn(points, p0, p1, r0, r1, *, k=16, chunk=100_000):
         jj = j.reshape(-1)
         d = round_cone_sdf(xx, p0[jj], p1[jj], r0[jj], r1[jj]).reshape(len(x), k)
         out[lo:lo + chunk] = d.min(axis=1)
-    # containment: the cones whose bounds hold the point (exact, and cheap at zero reach)
-    inside, _ = union_sdf(pts, p0, p1, r0, r1, reach=0.0, chunk=50_000)
-    np.minimum(out, inside, out=out)
+    # every cone within the first answer's distance (zero reach inside: the cones holding it)
+    exact, _ = union_sdf(pts, p0, p1, r0, r1, reach=np.maximum(out, 0.0) * (1 + 1e-9) + 1e-12, chunk=50_000)
+    np.minimum(out, exact, out=out)
     return out
