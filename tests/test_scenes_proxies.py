@@ -326,3 +326,30 @@ def test_patch_spheres_close_a_junction_gap():
     q, _, _, _ = _junction_samples(wp, lp, near, [])
     clear = min_capsule_clearance(q, wp.p0, wp.p1, wp.radius, reach=INSTR, chunk=20_000)
     assert len(q) > 1000 and 2 * np.max(np.maximum(clear, 0)) <= target_gap + 1e-9
+
+
+def test_union_distance_is_exact_next_to_wide_and_narrow_cones():
+    """``union_sdf_knn`` against the brute force over random unions mixing a few wide, long
+    cones with many narrow, short ones (where the nearest axis midpoints mislead), points inside
+    and outside."""
+    from hypothesis import given, settings, strategies as st
+
+    from scenes._geometry import union_sdf, union_sdf_knn
+
+    @settings(max_examples=25, deadline=None)
+    @given(st.integers(0, 2 ** 31 - 1))
+    def check(seed):
+        rng = np.random.default_rng(seed)
+        nw, nn = int(rng.integers(1, 4)), int(rng.integers(20, 80))
+        a = np.concatenate([rng.uniform(-30, 30, (nw, 3)), rng.uniform(-20, 20, (nn, 3))])
+        d = rng.normal(size=(nw + nn, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        length = np.concatenate([rng.uniform(20, 60, nw), rng.uniform(0.5, 3, nn)])
+        b = a + length[:, None] * d
+        r0 = np.concatenate([rng.uniform(8, 15, nw), rng.uniform(0.3, 2, nn)])
+        r1 = r0 * rng.uniform(0.7, 1.3, nw + nn)
+        x = rng.uniform(-45, 45, (400, 3))
+        exact = union_sdf(x, a, b, r0, r1, reach=500.0)[0]
+        np.testing.assert_allclose(union_sdf_knn(x, a, b, r0, r1), exact, atol=1e-9)
+
+    check()
