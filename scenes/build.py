@@ -197,6 +197,10 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
                            "tangent": (-e["tangent"]).round(6).tolist(), "radius_mm": e["radius"]}
     if wp is not None and inlet is None:
         raise InputError("wire: the graph has no vessel end to insert it from (pass wire=None)")
+    if wp is not None and wp.outer_diameter_mm >= 2.0 * inlet.radius:
+        raise InputError(f"wire {wp.name}: its {wp.outer_diameter_mm:.3g} mm diameter does not fit the inlet (node "
+                         f"{inlet.node}, radius {inlet.radius:.3g} mm): choose a thinner wire or another inlet; or the "
+                         f"lengths are not millimetres (a graph file takes --units; a volume's spacing is read as mm)")
     report["ends"] = {int(n): {"branch": e["branch"], "radius_mm": e["radius"], "point_mm": e["point"].round(4).tolist(),
                                "role": "inlet" if n == inlet_node else "outlet"} for n, e in sorted(ends.items())}
     for n, e in ends.items():
@@ -344,11 +348,17 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
     stable = True
     left = False
     done = 0
+    error = None
     for k in range(0, steps, check_every):
         n = min(check_every, steps - k)
         t0 = time.perf_counter()
-        for _ in range(n):
-            mujoco.mj_step(model, data)
+        try:
+            for _ in range(n):
+                mujoco.mj_step(model, data)
+        except mujoco.FatalError as exc:    # (MuJoCo's arena: hundreds of contacts at once)
+            error = str(exc).strip().splitlines()[0]
+            stable = False
+            break
         elapsed += time.perf_counter() - t0
         done += n
         if not np.all(np.isfinite(data.qpos)):
@@ -380,4 +390,4 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
             "tip_travel_mm": round(float(np.linalg.norm(tip1 - tip0)) * 1e3, 3),
             "max_excursion_mm": round(worst, 4), "max_excursion_sheath_mm": round(worst_sheath, 4),
             "stable": stable, "inside": bool(stable and worst <= rad), "tolerance_mm": rad,
-            "outside_through_outlet": left}
+            "outside_through_outlet": left} | ({"error": error} if error else {})

@@ -231,6 +231,12 @@ def _quat_to_mat(q) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+# MuJoCo (4.0.1) refuses a ``fromto`` shorter than about 2e-7 m ("fromto points too close in
+# geom"); a capsule shorter than a micrometre is written as a sphere at its midpoint (a wall
+# piece of a reconstruction at 0.04 mm voxels was 1e-8 m long)
+_MIN_FROMTO_M = 1e-6
+
+
 def _frame_quat(z_axis) -> list:
     return quat_z_to(np.asarray(z_axis, float)[None])[0].tolist()
 
@@ -328,8 +334,8 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         else:
             kw.update(contype=0, conaffinity=0)
         body = vessel if body is None else body
-        if np.linalg.norm(b - a) < 1e-12:
-            body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=a.tolist(), **kw)
+        if np.linalg.norm(b - a) < _MIN_FROMTO_M:
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=(0.5 * (a + b)).tolist(), **kw)
         else:
             body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[*a, *b], **kw)
 

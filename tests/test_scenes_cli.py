@@ -89,6 +89,40 @@ def test_bad_arguments_give_one_line_errors(tmp_path, capsys, argv, msg):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_wire_wider_than_the_inlet_is_a_units_error(tmp_path, capsys):
+    """The Y's SWC read as micrometres: the 0.035" wire cannot enter a 2 um inlet, which is what
+    a graph in the wrong unit looks like. One line naming the wire, the inlet and units."""
+    g = y_bifurcation()
+    write_graph(g, tmp_path / "y.swc")
+    rc = main(["scene", str(tmp_path / "y.swc"), "--out", str(tmp_path / "o"), "--formats", "mjcf", "--units", "um"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "wire 0.035" in err[0] and "inlet" in err[0] and "millimetres" in err[0]
+    assert not (tmp_path / "o").exists()
+    # without a wire the same vessel builds
+    assert main(["scene", str(tmp_path / "y.swc"), "--out", str(tmp_path / "o"), "--formats", "mjcf",
+                 "--units", "um", "--wire", "none"]) == 0
+    m = mujoco.MjModel.from_xml_path(str(tmp_path / "o" / "scene.xml"))
+    assert m.ngeom > 100
+
+
+def test_vascusynth_reconstruction_at_voxel_scale_builds_a_scene(shared_data, tmp_path, capsys):
+    """VascuSynth's noisy tree (0.04 voxels, not millimetres) reconstructed at voxel scale:
+    vessels of 0.01-0.1 'mm', wall pieces down to 1e-8 m, which MuJoCo refuses as capsules
+    ("fromto points too close"); the scene builds, and a wire wider than its inlet is refused."""
+    vol = shared_data / "vascusynth-p1" / "noise_image_0.nii.gz"
+    rec = tmp_path / "rec"
+    assert main(["reconstruct", str(vol), "--out", str(rec), "--length-scale", "voxel", "--levels", "1",
+                 "--no-picture"]) == 0
+    assert main(["scene", str(rec), "--out", str(tmp_path / "s"), "--formats", "mjcf", "--wire", "none"]) == 0
+    rep = json.loads((tmp_path / "s" / "scene_report.json").read_text())
+    assert rep["walls"]["count"] > 1000 and rep["walls"]["gap_below_instrument"]
+    capsys.readouterr()
+    assert main(["scene", str(rec), "--out", str(tmp_path / "w"), "--formats", "mjcf", "--wire", "0.014"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not fit the inlet" in err[0]
+
+
 def test_vmtk_aorta_scene_loads(shared_data, tmp_path):
     out = tmp_path / "aorta"
     assert main(["scene", str(shared_data / "vmtk-aorta" / "aorta-centerline.vtp"), "--out", str(out),
