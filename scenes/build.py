@@ -219,7 +219,7 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     t0 = time.perf_counter()
     spec = build_mjcf_spec(lumen=lumen, walls=walls, surface_vertices=V, mesh_file="vessel_surface.obj",
                            ends=ends, inlet=inlet, wire=wp, options=params.options,
-                           model_name=f"vascsim_{out.name.strip('.') or 'scene'}",
+                           model_name=f"vascsim_{_final_name(out)}",
                            part_elements=params.mjcf_part_elements, sheath_length_mm=params.sheath_length_mm)
     secs["mjcf_spec"] = time.perf_counter() - t0
     if "mjcf" in formats or "png" in formats:
@@ -317,6 +317,14 @@ def wire_points_mm(model, data, prefix="wire/"):
     pts = data.xpos[ids]
     tip = data.site_xpos[model.site(f"{prefix}wire_tip").id]
     return np.vstack([pts, tip[None]]) * 1e3
+
+
+def _final_name(out: Path) -> str:
+    """The scene folder's name, also while it is staged (``vascsim._outdir``: ``.NAME.XXXX.partial``)."""
+    import re
+
+    m = re.fullmatch(r"\.(.+)\.[^.]+\.partial", out.name)
+    return (m.group(1) if m else out.name.strip(".")) or "scene"
 
 
 def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, speed_m_s=0.02,

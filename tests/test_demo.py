@@ -20,5 +20,10 @@ def test_demo_runs_the_whole_chain(tmp_path):
     assert s["harness"]["steps"] > 0 and not s["harness"]["escaped"]
     for png in ("network/surface.png", "reconstruct/surface.png", "scene/scene.png"):
         assert (out / png).stat().st_size > 10_000, png
+    # the paths the stages recorded hold in the finished folder (relative to it, not to the
+    # staging folder it was built in)
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert (out / ev["surface"]).is_file() and (out / ev["reference"]).is_file()
+    assert ".partial" not in json.dumps(s)
     # refuses to run over its own output without --force
     assert main(["demo", "--out", str(out)]) == 2

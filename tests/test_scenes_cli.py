@@ -104,6 +104,8 @@ def test_a_wire_wider_than_the_inlet_is_a_units_error(tmp_path, capsys):
                  "--units", "um", "--wire", "none"]) == 0
     m = mujoco.MjModel.from_xml_path(str(tmp_path / "o" / "scene.xml"))
     assert m.ngeom > 100
+    # named after the folder, not after the staging folder it was written in
+    assert '<mujoco model="vascsim_o">' in (tmp_path / "o" / "scene.xml").read_text()[:200]
 
 
 def test_vascusynth_reconstruction_at_voxel_scale_builds_a_scene(shared_data, tmp_path, capsys):

@@ -32,11 +32,20 @@ def _say(msg):
     print(f"[demo] {msg}", file=sys.stderr, flush=True)
 
 
-def _stage(name, argv):
+def _stage(name, argv, cwd):
+    """``vascsim ARGV`` in the folder ``cwd`` (the staged demo folder: the paths the stages print
+    and record are relative to it, so they hold after it is moved into place)."""
+    import os
+
     from ..cli import main
 
     t = time.perf_counter()
-    rc = main(argv)
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        rc = main(argv)
+    finally:
+        os.chdir(here)
     if rc != 0:
         from recon.errors import VascsimError
 
@@ -79,8 +88,8 @@ def run(args) -> int:
         write_any_volume(roi, ph / "scan_no_walls.nii.gz")
         # 3. reconstruction
         _say("3/6 reconstructing: diffusion, level set, skeleton, radii, graph, smooth surface")
-        _stage("reconstruct", ["reconstruct", str(ph / "scan_no_walls.nii.gz"), "--out", str(tmp / "reconstruct"),
-                               "--levels", str(args.levels)])
+        _stage("reconstruct", ["reconstruct", "phantom/scan_no_walls.nii.gz", "--out", "reconstruct",
+                               "--levels", str(args.levels)], tmp)
         rep = json.loads((tmp / "reconstruct" / "report.json").read_text())
         summary["reconstruct"] = {"graph": rep.get("graph"), "truth": scan.graph.summary()}
         # 4. evaluation against the exact phantom surface
@@ -90,18 +99,18 @@ def run(args) -> int:
 
         tv, tf = truth_mesh(args.orientation)
         write_stl(PolyMesh.from_faces(tv, tf), ph / "truth_surface.stl")
-        _stage("evaluate", ["evaluate", str(tmp / "reconstruct" / "surface.stl"), "--reference",
-                            str(ph / "truth_surface.stl"), "--json", str(tmp / "evaluation.json")])
+        _stage("evaluate", ["evaluate", "reconstruct/surface.stl", "--reference", "phantom/truth_surface.stl",
+                            "--json", "evaluation.json"], tmp)
         summary["evaluation"] = json.loads((tmp / "evaluation.json").read_text())
         # 5. scenes
         _say("5/6 building MuJoCo and USD scenes with capsule proxies and a 0.035 inch guidewire")
-        _stage("scene", ["scene", str(tmp / "reconstruct"), "--out", str(tmp / "scene"), "--wire", "0.035"])
+        _stage("scene", ["scene", "reconstruct", "--out", "scene", "--wire", "0.035"], tmp)
         summary["scene"] = json.loads((tmp / "scene" / "scene_report.json").read_text())
         # 6. guidewire harness
         if importlib.util.find_spec("vascsim.commands.harness") is not None:
             _say("6/6 pushing the guidewire to the farthest end (query mode)")
-            _stage("harness", ["harness", str(tmp / "scene"), "--out", str(tmp / "harness"),
-                               "--mode", "query", "--steps", str(args.steps)])
+            _stage("harness", ["harness", "scene", "--out", "harness", "--mode", "query", "--steps", str(args.steps)],
+                   tmp)
             summary["harness"] = json.loads((tmp / "harness" / "summary.json").read_text())
         else:
             _say("6/6 guidewire harness: not built yet, skipped")
