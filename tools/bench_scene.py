@@ -222,16 +222,22 @@ def tip_bend(xml: Path) -> tuple:
     return axis, lat / np.linalg.norm(lat), g / max(np.linalg.norm(g), 1e-300)
 
 
+def tip_target(axis, g, direction: str) -> np.ndarray:
+    """The unit direction across the wire's ``axis`` that ``direction`` (``TIP_DIRECTIONS``) names:
+    gravity ``g`` projected across the axis, its opposite, or either side of both."""
+    down = g - (g @ axis) * axis
+    down /= np.linalg.norm(down)
+    side = np.cross(axis, down)
+    return {"down": down, "up": -down, "side+": side, "side-": -side}[direction]
+
+
 def rolled(xml: Path, direction: str) -> Path:
     """``xml`` with its ``wire_mount`` frame turned about the wire's axis so that the tip bends
     ``direction`` (``TIP_DIRECTIONS``: with gravity, against it, or across it either way)."""
     import re
 
     axis, bend, g = tip_bend(xml)
-    down = g - (g @ axis) * axis
-    down /= np.linalg.norm(down)
-    side = np.cross(axis, down)
-    want = {"down": down, "up": -down, "side+": side, "side-": -side}[direction]
+    want = tip_target(axis, g, direction)
     th = math.atan2(float(np.cross(bend, want) @ axis), float(bend @ want))
     txt = xml.read_text()
     mt = re.search(r'(<frame name="wire_mount"[^>]*?quat=")([^"]+)(")', txt)
@@ -270,9 +276,7 @@ def tip_rolls(rows: dict, steps: int, repeats: int, label: str = "") -> dict:
         xs = {k: rolled(r["xml"], direction) for k, r in rows.items()}
         for k, x in xs.items():       # the turn did what it says
             axis, bend, g = tip_bend(x)
-            dn = g - (g @ axis) * axis
-            dn /= np.linalg.norm(dn)
-            want = {"down": dn, "up": -dn, "side+": np.cross(axis, dn), "side-": -np.cross(axis, dn)}[direction]
+            want = tip_target(axis, g, direction)
             if not bend @ want > 0.999:
                 raise SystemExit(f"bench_scene: turning {k}'s mount left its tip bent {bend @ want:.3f} along {direction}")
         runs = {k: [] for k in rows}
@@ -374,8 +378,7 @@ def main(argv=None) -> int:
                 r["runs"].append(push_rate(r["xml"], a.steps))
         for r in rows.values():       # where each scene's own mount bends the tip: 1 down, -1 up
             axis, bend, g = tip_bend(r["xml"])
-            dn = g - (g @ axis) * axis
-            r["tip_bend_down"] = round(float(bend @ dn / np.linalg.norm(dn)), 3)
+            r["tip_bend_down"] = round(float(bend @ tip_target(axis, g, "down")), 3)
         lever_rows = levers(rows, a.lever_steps, a.lever_repeats) if a.levers else None
         roll_rows = tip_rolls(rows, a.steps, a.repeats) if a.tip_rolls else None
         same = same_vessel(tmp, wire, options, a.steps, a.repeats) if a.same_vessel else None

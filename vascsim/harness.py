@@ -498,7 +498,7 @@ class CollisionMonitor:
         # step rejection (query mode, PenaltyParams.max_halvings): the level of the sub-steps
         # (2**level per step), the steps left at it, the start states of the last two steps
         self._h0 = self.h
-        self._level, self._hold, self._cal_level = 0, 0, 0
+        self._level, self._hold = 0, 0
         self._kerns = {}
         self._state_spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
         nstate = mujoco.mj_stateSize(model, self._state_spec)
@@ -931,9 +931,8 @@ class CollisionMonitor:
         worst = 0.0
         for _ in range(2 ** self._level - 1):
             p = self._query_half()
-            if check and self._bad(p):
-                if can_refine:
-                    return out, True
+            if can_refine and self._bad(p):
+                return out, True
             if len(p["pen"]):
                 worst = max(worst, float(p["pen"].max()))
             self._finish_half(p)
