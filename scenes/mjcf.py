@@ -98,7 +98,9 @@ class SceneOptions:
                                 implicitly)
     contact_dampratio : float
     solimp : tuple              (dmin, dmax, width [m], midpoint, power); width None = wire radius / 4
-    wall_friction : float
+    wall_friction : float        sliding friction of the walls (the contacts take the larger of it and
+                                the wire's); 0 with a frictionless wire gives one-row contacts
+                                (condim 1, see :func:`wall_condim`)
     """
 
     timestep_s: float = 1e-3
@@ -125,6 +127,9 @@ class SceneOptions:
             raise InputError(f"cone={self.cone!r}: expected pyramidal or elliptic")
         if not (self.contact_timeconst_s > 0 and math.isfinite(self.contact_timeconst_s)):
             raise InputError(f"contact_timeconst_s={self.contact_timeconst_s!r}: expected a positive number of seconds")
+        if not (isinstance(self.wall_friction, (int, float)) and math.isfinite(self.wall_friction)
+                and self.wall_friction >= 0):
+            raise InputError(f"wall_friction={self.wall_friction!r}: expected a friction coefficient >= 0")
         if self.integrator != "discrete" and self.contact_timeconst_s < 2 * self.timestep_s:
             raise InputError(f"contact_timeconst_s={self.contact_timeconst_s!r}: expected >= 2 timesteps "
                              f"({2 * self.timestep_s:g} s) so contacts stay stable (any positive value with "
@@ -150,6 +155,13 @@ class SceneOptions:
         if s[2] is None:
             s[2] = 0.25 * wire_radius_m
         return s
+
+
+def wall_condim(friction: float) -> int:
+    """Contact dimension of the wall and sheath geoms (which outrank the wire's, so theirs is the
+    contact's): 3 (normal and sliding friction, a pyramid of four rows) or, where the friction
+    coefficient is 0, 1 (the normal alone: the same contact in one row)."""
+    return 3 if friction > 0 else 1
 
 
 @dataclass(frozen=True)
@@ -299,6 +311,9 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     # friction then is the walls', so they get the larger of the two coefficients (what MuJoCo
     # takes at equal priority)
     friction = max(options.wall_friction, wire.friction if wire is not None else 0.0)
+    # without friction a contact needs one constraint row, not a pyramid's four (each row costs a
+    # solve in the wire's dense metric: 1.4x the steps per second in the vmtk aorta)
+    condim = wall_condim(friction)
 
     m_surface = spec.add_material(name="vessel_surface", rgba=[0.80, 0.22, 0.20, 0.35], specular=0.3,
                                   shininess=0.4)
@@ -329,7 +344,7 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         if name is not None:
             kw["name"] = name
         if collide:
-            kw.update(contype=WALL_CONTYPE, conaffinity=WALL_CONAFFINITY, condim=3, priority=WALL_PRIORITY,
+            kw.update(contype=WALL_CONTYPE, conaffinity=WALL_CONAFFINITY, condim=condim, priority=WALL_PRIORITY,
                       friction=[friction, 0.005, 0.0001], solref=solref, solimp=solimp)
         else:
             kw.update(contype=0, conaffinity=0)

@@ -150,6 +150,54 @@ def test_wall_contacts_take_the_scene_contact_parameters(y_scene):
     assert seen > 0
 
 
+def test_frictionless_scene_has_one_row_contacts(tmp_path):
+    """Walls without friction and a frictionless wire: the walls' condim is 1 (they outrank the
+    wire, so it is the contacts'), every contact is one constraint row, and the push still stays
+    inside; with friction the same scene has condim-3 contacts of a pyramid's four rows."""
+    import mujoco
+
+    from scenes.guidewire import wire_preset
+    from scenes.mjcf import SceneOptions, wall_condim
+
+    assert wall_condim(0.0) == 1 and wall_condim(0.05) == 3
+    g = y_bifurcation()
+    surface = mesh_graph(g, levels=2)
+    rows = {}
+    for name, wire, opt in (("frictionless", wire_preset("0.018", friction=0.0), SceneOptions(wall_friction=0.0)),
+                            ("friction", wire_preset("0.018"), SceneOptions())):
+        out = tmp_path / name
+        out.mkdir()
+        rep = build_scene(g, surface, out, formats=("mjcf",), wire=wire,
+                          params=SceneParams(push_steps=600, options=opt))
+        assert rep["push"]["inside"]
+        m = mujoco.MjModel.from_xml_path(str(out / "scene.xml"))
+        kind = m.geom_user[:, GEOM_USER.index("kind")]
+        wall = np.isin(kind, (KIND_WALL, KIND_SHEATH))
+        want = 1 if name == "frictionless" else 3
+        assert np.all(m.geom_condim[wall] == want)
+        d = mujoco.MjData(m)
+        d.ctrl[m.actuator("wire/wire_push").id] = 0.03
+        ncon = nefc = 0
+        for _ in range(1500):
+            mujoco.mj_step(m, d)
+            assert all(c.dim == want for c in d.contact[:d.ncon])
+            ncon += d.ncon
+            nefc += int(np.sum(d.efc_type == mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL)) + \
+                int(np.sum(d.efc_type == mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS))
+        assert ncon > 0
+        rows[name] = nefc / ncon
+    assert rows["frictionless"] == 1.0 and rows["friction"] == 4.0
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf")])
+def test_bad_wall_friction_is_refused(bad):
+    from recon.errors import InputError
+    from scenes.mjcf import SceneOptions
+
+    with pytest.raises(InputError, match="wall_friction"):
+        SceneOptions(wall_friction=bad)
+
+
 def test_a_vessel_in_parts_is_the_same_vessel(y_scene, tmp_path):
     """A scene built in attached parts (``parts/*.xml``) loads from XML to the model its MjSpec
     compiles, with the same vessel geoms (kind, provenance, pose, size) as the one-piece scene."""

@@ -17,6 +17,8 @@ Measured, interleaved (ours, CathSim, ours, ...) so machine load hits both alike
   tip's bend (at rest) points down (with gravity), up and to either side, in both scenes alike;
   the default mounts differ (ours bends down in the vmtk aorta, CathSim's up), and where the bend
   points decides how often the tip drags on the wall;
+* ``--frictionless``: wire and walls without friction in both scenes, so that every contact is
+  one constraint row (condim 1) instead of a friction pyramid's four;
 * ``--same-vessel``: one vessel walled both ways. CathSim's phantom goes through our own chain
   (``tools/cathsim_phantom.py``: its lumen as a CTA-like scan, ``recon.reconstruct``, our
   scene), and CathSim's hull scene gets its wire where our scene mounts it; both pushed as
@@ -26,7 +28,8 @@ Measured, interleaved (ours, CathSim, ours, ...) so machine load hits both alike
 CathSim's wire goes where CathSim's own guidewire starts (origin, along +y, tip 15 mm in).
 
     python tools/bench_scene.py [--steps 3000] [--repeats 3] [--wire 0.035] [--levers [--lever-steps 2000]
-                                [--lever-repeats 2]] [--tip-rolls] [--same-vessel] [--json out.json]
+                                [--lever-repeats 2]] [--tip-rolls] [--same-vessel] [--frictionless]
+                                [--json out.json]
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ def build_cathsim(out_dir: Path, wire, options) -> Path:
     import mujoco
 
     from scenes.guidewire import guidewire_spec
-    from scenes.mjcf import WALL_CONAFFINITY, WALL_CONTYPE, WALL_PRIORITY
+    from scenes.mjcf import WALL_CONAFFINITY, WALL_CONTYPE, WALL_PRIORITY, wall_condim
 
     src = DATA / "cathsim-low-tort" / "low_tort.xml"
     spec = mujoco.MjSpec.from_file(str(src))
@@ -78,7 +81,7 @@ def build_cathsim(out_dir: Path, wire, options) -> Path:
         # as in our scene (scenes.mjcf): the walls' contact parameters apply as set
         geom.priority = WALL_PRIORITY
         geom.friction = [max(options.wall_friction, wire.friction), 0.005, 0.0001]
-        geom.condim = 3
+        geom.condim = wall_condim(max(options.wall_friction, wire.friction))
     # CathSim's guidewire: base at the origin, along +y, tip 15 mm past the origin
     L = wire.length_mm * 1e-3
     frame = spec.worldbody.add_frame(name="wire_mount", pos=[0.0, -(L - 0.015), 0.0],
@@ -347,6 +350,8 @@ def main(argv=None) -> int:
                     help="also measure both scenes with the tip bent down, up and to either side")
     ap.add_argument("--same-vessel", action="store_true",
                     help="also compare on one vessel: our scene of CathSim's phantom (reconstructed) and its hulls")
+    ap.add_argument("--frictionless", action="store_true",
+                    help="wire and walls without friction (one-row contacts, condim 1) in both scenes")
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     a = ap.parse_args(argv)
     if not (DATA / "cathsim-low-tort" / "low_tort.xml").is_file():
@@ -359,8 +364,8 @@ def main(argv=None) -> int:
     from scenes.guidewire import wire_preset
     from scenes.mjcf import SceneOptions
 
-    wire = wire_preset(a.wire)
-    options = SceneOptions()
+    wire = wire_preset(a.wire, friction=0.0) if a.frictionless else wire_preset(a.wire)
+    options = SceneOptions(wall_friction=0.0) if a.frictionless else SceneOptions()
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench_scene_") as tmp:
         tmp = Path(tmp)
@@ -382,7 +387,8 @@ def main(argv=None) -> int:
         lever_rows = levers(rows, a.lever_steps, a.lever_repeats) if a.levers else None
         roll_rows = tip_rolls(rows, a.steps, a.repeats) if a.tip_rolls else None
         same = same_vessel(tmp, wire, options, a.steps, a.repeats) if a.same_vessel else None
-    res = {"wire": wire.name, "segments": wire.segments, "options": asdict(options), "steps": a.steps,
+    res = {"wire": wire.name, "segments": wire.segments, "wire_friction": wire.friction,
+           "options": asdict(options), "steps": a.steps,
            "repeats": a.repeats, "our_scene_build_seconds": round(build_s, 3)}
     if a.levers:
         res["lever_steps"], res["lever_repeats"] = a.lever_steps, a.lever_repeats
