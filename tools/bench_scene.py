@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 import tempfile
@@ -44,7 +45,11 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
+# one BLAS thread: OpenBLAS's idle threads spin after each call and their CPU time would count
+# against whichever scene runs next (steps per CPU second are the figures compared)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -357,8 +362,6 @@ def main(argv=None) -> int:
     if not (DATA / "cathsim-low-tort" / "low_tort.xml").is_file():
         print(f"bench_scene: {DATA} is missing the CathSim and vmtk data", file=sys.stderr)
         return 2
-    import os
-
     import mujoco
 
     from scenes.guidewire import wire_preset
