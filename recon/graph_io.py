@@ -45,9 +45,14 @@ def graph_to_dict(graph: VascularGraph) -> dict:
 
 def graph_from_dict(d: dict, *, source: str = "graph") -> VascularGraph:
     """Build and validate a graph from graph.json content."""
-    if not isinstance(d, dict) or "branches" not in d:
+    if not isinstance(d, dict) or not isinstance(d.get("branches"), list):
         raise GraphError(f"{source}: not a graph.json (no 'branches' list)")
-    scale = to_mm_factor(d.get("units", "mm"))
+    if not isinstance(d.get("nodes", []), list):
+        raise GraphError(f"{source}: malformed graph.json ('nodes' is not a list)")
+    try:
+        scale = to_mm_factor(d.get("units", "mm"))
+    except InputError as e:
+        raise GraphError(f"{source}: {e}") from None
     g = VascularGraph()
     g.attrs = {k: v for k, v in d.items() if k not in ("units", "nodes", "branches")}
     try:
@@ -57,7 +62,7 @@ def graph_from_dict(d: dict, *, source: str = "graph") -> VascularGraph:
             extra = {k: v for k, v in b.items() if k not in ("id", "source", "target", "points", "radii")}
             g.add_branch(b["source"], b["target"], np.asarray(b["points"], dtype=float) * scale,
                          np.asarray(b["radii"], dtype=float) * scale, b.get("id"), **extra)
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError) as e:     # (AttributeError: a branch not an object)
         if isinstance(e, GraphError):
             raise
         raise GraphError(f"{source}: malformed graph.json ({type(e).__name__}: {e})") from None
@@ -71,7 +76,7 @@ def graph_from_dict(d: dict, *, source: str = "graph") -> VascularGraph:
 
 def read_graph_json(path) -> VascularGraph:
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding=_text_encoding(path)) as f:
             d = json.load(f)
     except json.JSONDecodeError as e:
         raise GraphError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
@@ -92,7 +97,7 @@ def read_swc(path, *, units: str = "mm") -> VascularGraph:
     """
     scale = to_mm_factor(units)
     rows = []
-    with open(path, encoding="utf-8", errors="replace") as f:
+    with open(path, encoding=_text_encoding(path), errors="replace") as f:
         for ln, line in enumerate(f, 1):
             line = line.split("#", 1)[0].strip()
             if not line:
@@ -103,8 +108,15 @@ def read_swc(path, *, units: str = "mm") -> VascularGraph:
             try:
                 rows.append((int(float(parts[0])), int(float(parts[1])), float(parts[2]), float(parts[3]),
                              float(parts[4]), float(parts[5]), int(float(parts[6]))))
-            except ValueError:
+            except (ValueError, OverflowError):
                 raise GraphError(f"{path}:{ln}: SWC line has a non-numeric column: {line!r}") from None
+            if not all(-2**63 <= v < 2**63 for v in (rows[-1][0], rows[-1][6])):
+                raise GraphError(f"{path}:{ln}: SWC sample id or parent id beyond 64-bit integers: {line!r}")
+            if not np.all(np.isfinite(rows[-1][2:6])):
+                raise GraphError(f"{path}:{ln}: SWC sample {rows[-1][0]} has a NaN or infinite coordinate or radius")
+            if not rows[-1][5] > 0:
+                raise GraphError(f"{path}:{ln}: SWC sample {rows[-1][0]} has radius {rows[-1][5]:g}, "
+                                 "which is not positive")
     if not rows:
         raise GraphError(f"{path}: SWC file has no samples")
     ids = {r[0]: i for i, r in enumerate(rows)}
@@ -231,9 +243,19 @@ def read_vtp_centerlines(path, *, units: str = "mm", radius_array: str = "Maximu
     scale = to_mm_factor(units)
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such file")
+    if os.path.getsize(path) == 0:
+        raise GraphError(f"{path}: empty file (expected VTK XML polydata centerlines)")
+    from vtkmodules.vtkCommonCore import vtkObject
+
     reader = vtkXMLPolyDataReader()
     reader.SetFileName(str(path))
-    reader.Update()
+    # VTK prints a malformed file's parser errors (a dozen lines) on stderr: the error below says it
+    shown = vtkObject.GetGlobalWarningDisplay()
+    vtkObject.GlobalWarningDisplayOff()
+    try:
+        reader.Update()
+    finally:
+        vtkObject.SetGlobalWarningDisplay(shown)
     poly = reader.GetOutput()
     if poly is None or poly.GetNumberOfPoints() == 0:
         raise GraphError(f"{path}: not a readable VTK polydata file with points")
@@ -258,7 +280,11 @@ def merge_polylines(polylines, *, merge_tol: float = 0.5) -> VascularGraph:
 
     ``polylines`` is a list of ``(points (n,3) mm, radii (n,) mm)``. A point of a
     later path is "shared" while its distance to the graph so far is below
-    ``merge_tol * radius``; the path's last shared point is where it branches off.
+    ``merge_tol * radius``. A path that starts shared (the usual inlet-to-outlet order)
+    leaves the graph at its last shared point before its first unshared one; a path that
+    ends shared (outlet-to-inlet order) joins it at its first shared point after its last
+    unshared one; one shared at both ends and not in between (a loop) does both; one
+    shared at neither end is a new tree.
     """
     from scipy.spatial import cKDTree
 
@@ -270,36 +296,55 @@ def merge_polylines(polylines, *, merge_tol: float = 0.5) -> VascularGraph:
             g.add_branch(a, b, p, r)
             continue
         # all points of the graph so far, with (branch, index)
-        allp, owner = [], []
-        for b in g.branches.values():
-            allp.append(b.points)
-            owner += [(b.id, i) for i in range(len(b.points))]
-        tree = cKDTree(np.concatenate(allp))
+        allp = np.concatenate([b.points for b in g.branches.values()])
+        tree = cKDTree(allp)
         dist, idx = tree.query(p)
         ref_r = np.concatenate([b.radii for b in g.branches.values()])[idx]
         shared = dist <= merge_tol * np.maximum(ref_r, r)
         if shared.all():
             continue  # a duplicate path
-        if not shared[0]:
+        if not shared[0] and not shared[-1]:
             # a new tree (separate inlet)
             a, b = g.add_node(p[0]), g.add_node(p[-1])
             g.add_branch(a, b, p, r)
             continue
-        k_off = int(np.argmin(shared))  # first unshared point
-        j = k_off - 1  # last shared point: the joint
-        bid, bi = owner[idx[j]]
-        br = g.branches[bid]
-        if bi == 0:
-            joint = br.source
-        elif bi == len(br.points) - 1:
-            joint = br.target
-        else:  # split the branch at bi
-            joint = g.add_node(br.points[bi])
-            g.add_branch(joint, br.target, br.points[bi:], br.radii[bi:])
-            br.points, br.radii, br.target = br.points[:bi + 1], br.radii[:bi + 1], joint
-        end = g.add_node(p[-1])
-        g.add_branch(joint, end, np.vstack([g.nodes[joint], p[k_off:]]), np.concatenate([[r[j]], r[k_off:]]))
+        lo = int(np.argmin(shared)) if shared[0] else 0                         # first unshared point
+        hi = len(p) - 1 - int(np.argmin(shared[::-1])) if shared[-1] else len(p) - 1  # last unshared point
+        if shared[0] and shared[-1]:
+            # leaves and rejoins: a loop, unless it strays from the graph for a few radii only
+            run = p[lo - 1:hi + 2]
+            if np.linalg.norm(np.diff(run, axis=0), axis=1).sum() < 4.0 * float(r[lo - 1:hi + 2].max()):
+                continue
+        pts, rad = p[lo:hi + 1], r[lo:hi + 1]
+        a = _joint_at(g, p[lo - 1]) if shared[0] else g.add_node(p[0])
+        b = _joint_at(g, p[hi + 1]) if shared[-1] else g.add_node(p[-1])
+        if shared[0]:
+            pts, rad = np.vstack([g.nodes[a], pts]), np.concatenate([[r[lo - 1]], rad])
+        if shared[-1]:
+            pts, rad = np.vstack([pts, g.nodes[b]]), np.concatenate([rad, [r[hi + 1]]])
+        g.add_branch(a, b, pts, rad)
     return g.validate()
+
+
+def _joint_at(g: VascularGraph, q) -> int:
+    """The node at the graph point nearest ``q``: a branch end's node, or a new node that splits
+    the branch there."""
+    best = None
+    for b in g.branches.values():
+        d = np.linalg.norm(b.points - q, axis=1)
+        i = int(np.argmin(d))
+        if best is None or d[i] < best[0]:
+            best = (d[i], b.id, i)
+    _, bid, bi = best
+    br = g.branches[bid]
+    if bi == 0:
+        return br.source
+    if bi == len(br.points) - 1:
+        return br.target
+    joint = g.add_node(br.points[bi])
+    g.add_branch(joint, br.target, br.points[bi:], br.radii[bi:])
+    br.points, br.radii, br.target = br.points[:bi + 1], br.radii[:bi + 1], joint
+    return joint
 
 
 # --------------------------------------------------------------------------- dispatch
@@ -320,6 +365,10 @@ def read_graph(path, *, units: str = "mm") -> VascularGraph:
             return read_vtp_centerlines(path, units=units)
     except UnicodeDecodeError:
         raise GraphError(f"{path}: not a text file") from None
+    except GraphError as e:     # the graph's own checks (a branch's NaN, a bad radius): name the file
+        if str(path) in str(e):
+            raise
+        raise GraphError(f"{path}: {e}") from None
     raise InputError(f"{path}: unknown graph format {ext!r}; expected .json, .swc or .vtp")
 
 
@@ -332,6 +381,13 @@ def write_graph(graph: VascularGraph, path, *, units: str = "mm") -> None:
         write_swc(graph, path, units=units)
     else:
         raise InputError(f"{path}: cannot write graph format {ext!r}; expected .json or .swc")
+
+
+def _text_encoding(path) -> str:
+    """UTF-8, without the byte-order mark Windows editors put first, or UTF-16 where its mark says so."""
+    with open(path, "rb") as f:
+        head = f.read(2)
+    return "utf-16" if head in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
 
 
 def _atomic_write_text(path, text: str) -> None:

@@ -157,6 +157,17 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     t0 = time.perf_counter()
     pp = params.proxies
     sections, src = _sections_of(g, surface, pp)
+    # the inlet, and whether the wire fits it, before the proxies (minutes on a large tree)
+    ends = scene_ends(g, sections)
+    inlet_node = choose_inlet(g, ends, params.inlet_node)
+    if wp is not None and inlet_node is None:
+        raise InputError("wire: the graph has no vessel end to insert it from (a closed loop: build it without a "
+                         "wire, --wire none)")
+    if wp is not None and wp.outer_diameter_mm >= 2.0 * ends[inlet_node]["radius"]:
+        raise InputError(f"wire {wp.name}: its {wp.outer_diameter_mm:.3g} mm diameter does not fit the inlet (node "
+                         f"{inlet_node}, radius {ends[inlet_node]['radius']:.3g} mm): choose a thinner wire or another "
+                         f"inlet; or the lengths are not millimetres (a graph file takes --units; a volume's spacing "
+                         f"is read as mm)")
     lumen = lumen_proxies(sections, merge_tol_mm=pp.merge_tol_mm, merge_tol_frac=pp.merge_tol_frac)
     declared = [d for d in params.instruments_mm] + ([wp.outer_diameter_mm] if wp else [])
     thinnest = float(min(declared)) if declared else 0.014 * 25.4
@@ -166,7 +177,6 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     walls = wall_proxies(sections, g, wall_base, thinnest_instrument_mm=thinnest, params=pp)
     secs["proxies"] = time.perf_counter() - t0
     V, F, FB = _triangulated(surface.levels[-1])
-    ends = scene_ends(g, sections)
     t0 = time.perf_counter()
     dev = lumen_deviation(lumen, V, F, open_ends=[(e["point"], e["tangent"], e["radius"]) for e in ends.values()])
     secs["deviation"] = time.perf_counter() - t0
@@ -180,7 +190,6 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     report["proxy_params"] = asdict(pp)
 
     # ---------------------------------------------------------------- inlet
-    inlet_node = choose_inlet(g, ends, params.inlet_node)
     inlet = None
     if inlet_node is not None:
         e = ends[inlet_node]
@@ -195,12 +204,6 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
                       ring_points=ring_points(sec, i, w, K), wall_radius=float(w))
         report["inlet"] = {"node": int(inlet_node), "branch": int(b), "point_mm": e["point"].round(4).tolist(),
                            "tangent": (-e["tangent"]).round(6).tolist(), "radius_mm": e["radius"]}
-    if wp is not None and inlet is None:
-        raise InputError("wire: the graph has no vessel end to insert it from (pass wire=None)")
-    if wp is not None and wp.outer_diameter_mm >= 2.0 * inlet.radius:
-        raise InputError(f"wire {wp.name}: its {wp.outer_diameter_mm:.3g} mm diameter does not fit the inlet (node "
-                         f"{inlet.node}, radius {inlet.radius:.3g} mm): choose a thinner wire or another inlet; or the "
-                         f"lengths are not millimetres (a graph file takes --units; a volume's spacing is read as mm)")
     report["ends"] = {int(n): {"branch": e["branch"], "radius_mm": e["radius"], "point_mm": e["point"].round(4).tolist(),
                                "role": "inlet" if n == inlet_node else "outlet"} for n, e in sorted(ends.items())}
     for n, e in ends.items():
@@ -249,8 +252,11 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
         report["files"]["mjb"] = "scene.mjb"
         if wp is not None:
             outlets = [(e["point"], e["tangent"], e["radius"]) for n, e in ends.items() if n != inlet.node]
-            pc = push_check(model, lumen, inlet, wp, steps=params.push_steps, speed_m_s=params.push_speed_m_s,
-                            outlets=outlets)
+            # against the vessel's own cross-sections: the walls follow them, a lumen merged with a
+            # coarse --merge-tol-mm cuts its bends by up to that tolerance
+            vessel = lumen if pp.merge_tol_mm is None and pp.merge_tol_frac is None else lumen_proxies(sections)
+            pc = push_check(model, vessel, inlet, wp, steps=params.push_steps, speed_m_s=params.push_speed_m_s,
+                            outlets=outlets, sheath_length_mm=params.sheath_length_mm)
             report["push"] = pc
         if "png" in formats:
             from .render import render_png
@@ -328,11 +334,16 @@ def _final_name(out: Path) -> str:
 
 
 def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, speed_m_s=0.02,
-               check_every=20, outlets=()) -> dict:
+               check_every=20, outlets=(), sheath_length_mm=None) -> dict:
     """Push the wire from the inlet and check that it stays in the lumen (plain MuJoCo).
 
     Every ``check_every`` steps the wire's axis points past the inlet plane are tested against
     the lumen proxy union (signed distance, mm), those before it against the sheath cylinder.
+    Axis points that have not yet been pushed as far as the inlet along the wire (arc length from
+    the base below the base's distance to the inlet plane) cannot be in the vessel: those within
+    the sheath's length (``sheath_length_mm``, default :func:`scenes.mjcf._sheath_length`) are
+    tested against the sheath, the rest lie outside the patient, in free space, and are not
+    tested (a thin wire stalled in a narrow vessel bows there, several inlet radii off the axis).
     ``outlets``: (centre, outward tangent, radius) of the open vessel ends the wire may leave by
     (mm): points past such an end's plane within two radii of its axis have left through it and
     are not tested (``outside_through_outlet`` says whether any did).
@@ -349,6 +360,14 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
     t = t / np.linalg.norm(t)
     p_in = np.asarray(inlet.point, float)
     rmax = float(np.maximum(lumen.r0, lumen.r1).max())
+    if sheath_length_mm is None:
+        from .mjcf import _sheath_length
+
+        sheath_length_mm = _sheath_length(wire, inlet)
+    # arc length of each axis point (segment starts, then the tip) from the inlet plane at the
+    # start, and the push joint that moves them along the wire
+    arc0 = np.arange(wire.segments + 1) * wire.segment_length_mm - (wire.length_mm - wire.insert_mm)
+    push_q = model.jnt_qposadr[model.joint("wire/wire_push").id]
     worst, worst_sheath = -np.inf, -np.inf
     mujoco.mj_forward(model, data)
     tip0 = data.site_xpos[model.site("wire/wire_tip").id].copy()
@@ -375,9 +394,12 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
         pts = wire_points_mm(model, data)
         ax = (pts - p_in) @ t
         radial = np.linalg.norm((pts - p_in) - ax[:, None] * t, axis=1)
+        # not yet pushed in: in the sheath or outside the patient
+        proximal = arc0 + 1e3 * float(data.qpos[push_q]) < 0
         # the sheath: before the inlet plane and near its axis (a vessel may curve back behind it)
-        sheath = (ax <= 0) & (radial <= 3.0 * inlet.radius)
+        sheath = proximal | ((ax <= 0) & (radial <= 3.0 * inlet.radius))
         inside = ~sheath
+        sheath &= ax >= -sheath_length_mm
         for c_o, t_o, r_o in outlets:        # out through an open end: not in the vessel any more
             d_o = pts - np.asarray(c_o, float)
             a_o = d_o @ np.asarray(t_o, float)

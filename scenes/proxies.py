@@ -455,7 +455,7 @@ def _merge_runs(c, r, tol_mm, tol_frac=None, protect=None):
     return np.asarray(keep)
 
 
-def _distinct(c, r, rel=1e-6):
+def _distinct(c, r, rel=1e-6, bid=None):
     """Indices of sections that are not (nearly) on top of the previous kept one; ends kept,
     unless contained in their neighbour (below)."""
     keep = [0]
@@ -465,7 +465,9 @@ def _distinct(c, r, rel=1e-6):
         elif k == len(c) - 1 and len(keep) > 1:
             keep[-1] = k
     if len(keep) < 2:
-        raise InputError(f"sections: a branch has no two distinct cross-sections (centres {c[0]} .. {c[-1]})")
+        which = "a branch" if bid is None else f"branch {bid}"
+        raise InputError(f"sections: {which} has no two distinct cross-sections (centres {c[0]} .. {c[-1]}, "
+                         f"{np.linalg.norm(c[-1] - c[0]):.3g} mm apart): its end nodes nearly coincide, merge them")
     # an end section whose sphere lies inside its neighbour's adds nothing to the lumen union (the
     # hull of the two is the bigger sphere), but a wall ring on it runs inward through that sphere
     # and leaves its far side bare (a demo phantom's loop closing in a 0.12 mm pinch opened a
@@ -505,7 +507,7 @@ def lumen_proxies(sections, *, merge_tol_mm: float | None = None,
         c = np.asarray(sec.centers, float)
         r = np.asarray(sec.radii, float)
         s = np.asarray(sec.s, float)
-        idx = _distinct(c, r)
+        idx = _distinct(c, r, bid=bid)
         pr = None if protect is None or bid not in protect else np.asarray(protect[bid], bool)[idx]
         k = idx[_merge_runs(c[idx], r[idx], merge_tol_mm, merge_tol_frac, pr)]
         a, b = k[:-1], k[1:]
@@ -701,6 +703,12 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
         w = np.maximum(params.wall_radius_frac * np.minimum(r[ia], r[ib]), params.wall_radius_min_mm)
         K = _ring_count(np.concatenate([r[ia], r[ib]]), np.concatenate([w, w]), params, probe)
         ring_count[bid] = K
+        # w follows a segment's narrower end: where its ends differ several-fold in radius (an SWC
+        # side branch starts at its parent's sample, with the parent's radius: 12 mm to 1 mm in
+        # one step off an aorta), even ring_max capsules leave the ring open at the wide end;
+        # fatten such a segment's capsules until its ring closes (2 (r + w) sin(pi / 2K) <= w)
+        sa = math.sin(0.5 * math.pi / K)
+        w = np.maximum(w, 2.0 * sa * np.maximum(r[ia], r[ib]) / (1.0 - 2.0 * sa))
         th = 2.0 * math.pi * np.arange(K) / K
         cos, sin = np.cos(th), np.sin(th)
         for rr in (r[ia], r[ib]):

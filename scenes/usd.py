@@ -55,6 +55,34 @@ def _int_array(a):
     return Vt.IntArray.FromNumpy(np.ascontiguousarray(np.asarray(a, np.int32).reshape(-1)))
 
 
+def _fits_int32(a) -> bool:
+    a = np.asarray(a, np.int64).reshape(-1)
+    return a.size == 0 or bool(a.min() >= -2**31 and a.max() < 2**31)
+
+
+def _id_type(a):
+    """``Int`` for ids (node, branch) that fit 32 bits, else ``Int64`` (SWC sample ids may not)."""
+    from pxr import Sdf
+
+    return Sdf.ValueTypeNames.Int if _fits_int32(a) else Sdf.ValueTypeNames.Int64
+
+
+def _id_array(a):
+    """Ids as ``(Vt array, its type name)``: int32 where they fit, else int64."""
+    from pxr import Sdf, Vt
+
+    a = np.ascontiguousarray(np.asarray(a, np.int64).reshape(-1))
+    if _fits_int32(a):
+        return Vt.IntArray.FromNumpy(a.astype(np.int32)), Sdf.ValueTypeNames.IntArray
+    return Vt.Int64Array.FromNumpy(a), Sdf.ValueTypeNames.Int64Array
+
+
+def _tok(n) -> str:
+    """An id in a prim name: ``-3`` is not a valid path character, so negative ids read ``m3``."""
+    n = int(n)
+    return str(n) if n >= 0 else f"m{-n}"
+
+
 def _set_attr(prim, name, value, type_name):
     attr = prim.CreateAttribute(name, type_name, custom=True)
     attr.Set(value)
@@ -106,7 +134,7 @@ def _capsules(stage, parent, names, a, b, radius, attrs, *, purpose=None, collid
                 attr("primvars:displayColor", T.Color3fArray, col)
             for key, (vals, tname) in attrs.items():
                 v = vals[i]
-                attr(f"vascsim:{key}", tname, int(v) if tname == T.Int else float(v), custom=True)
+                attr(f"vascsim:{key}", tname, int(v) if tname in (T.Int, T.Int64) else float(v), custom=True)
             if collider:
                 ps.SetInfo("apiSchemas", schemas)
                 if material is not None:
@@ -179,16 +207,18 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
                 mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.catmullClark if nm == "limit" else UsdGeom.Tokens.none)
                 lo, hi = pts.min(axis=0), pts.max(axis=0)
                 mesh.CreateExtentAttr([Gf.Vec3f(*lo), Gf.Vec3f(*hi)])
-                fb = pv.CreatePrimvar("vascsim:faceBranch", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform)
-                fb.Set(_int_array(lvl.face_branch))
-                fn = pv.CreatePrimvar("vascsim:faceNode", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform)
-                fn.Set(_int_array(lvl.face_node))
+                ids, tname = _id_array(lvl.face_branch)
+                fb = pv.CreatePrimvar("vascsim:faceBranch", tname, UsdGeom.Tokens.uniform)
+                fb.Set(ids)
+                ids, tname = _id_array(lvl.face_node)
+                fn = pv.CreatePrimvar("vascsim:faceNode", tname, UsdGeom.Tokens.uniform)
+                fn.Set(ids)
         vs.SetVariantSelection("limit")
 
     # ---------------------------------------------------------------- centerlines
     UsdGeom.Xform.Define(stage, "/World/Vessel/Centerlines")
     for bid, b in sorted(graph.branches.items()):
-        c = UsdGeom.BasisCurves.Define(stage, f"/World/Vessel/Centerlines/branch_{bid}")
+        c = UsdGeom.BasisCurves.Define(stage, f"/World/Vessel/Centerlines/branch_{_tok(bid)}")
         c.CreateTypeAttr(UsdGeom.Tokens.linear)
         c.CreateCurveVertexCountsAttr([len(b.points)])
         pts = np.asarray(b.points, float) * MM
@@ -200,23 +230,23 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
         c.CreateExtentAttr([Gf.Vec3f(*lo), Gf.Vec3f(*hi)])
         c.CreatePurposeAttr(UsdGeom.Tokens.guide)
         p = c.GetPrim()
-        _set_attr(p, "vascsim:branch", int(bid), Sdf.ValueTypeNames.Int)
-        _set_attr(p, "vascsim:source", int(b.source), Sdf.ValueTypeNames.Int)
-        _set_attr(p, "vascsim:target", int(b.target), Sdf.ValueTypeNames.Int)
+        _set_attr(p, "vascsim:branch", int(bid), _id_type(bid))
+        _set_attr(p, "vascsim:source", int(b.source), _id_type(b.source))
+        _set_attr(p, "vascsim:target", int(b.target), _id_type(b.target))
 
     I, F = Sdf.ValueTypeNames.Int, Sdf.ValueTypeNames.Double
     # ---------------------------------------------------------------- lumen proxies
-    _capsules(stage, "/World/Vessel/Lumen", [f"lumen_b{int(b)}_s{int(s)}" for b, s in zip(lumen.branch, lumen.segment)],
+    _capsules(stage, "/World/Vessel/Lumen", [f"lumen_b{_tok(b)}_s{int(s)}" for b, s in zip(lumen.branch, lumen.segment)],
               lumen.p0 * MM, lumen.p1 * MM, 0.5 * (lumen.r0 + lumen.r1) * MM,
-              {"branch": (lumen.branch, I), "segment": (lumen.segment, I), "s0": (lumen.s0, F), "s1": (lumen.s1, F),
-               "r0": (lumen.r0, F), "r1": (lumen.r1, F)},
+              {"branch": (lumen.branch, _id_type(lumen.branch)), "segment": (lumen.segment, I),
+               "s0": (lumen.s0, F), "s1": (lumen.s1, F), "r0": (lumen.r0, F), "r1": (lumen.r1, F)},
               purpose=UsdGeom.Tokens.guide, color=(0.25, 0.55, 0.95))
     # ---------------------------------------------------------------- wall proxies
     tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds", PATCH: "pt"}
-    wnames = [f"wall_b{int(b)}_s{int(s)}_{tag[int(k)]}{int(r)}" + (f"_l{int(lv)}" if int(k) != RING else "") + f"_p{int(pc)}"
+    wnames = [f"wall_b{_tok(b)}_s{int(s)}_{tag[int(k)]}{int(r)}" + (f"_l{int(lv)}" if int(k) != RING else "") + f"_p{int(pc)}"
               for b, s, k, r, lv, pc in zip(walls.branch, walls.segment, walls.kind, walls.ring, walls.level, walls.piece)]
     _capsules(stage, "/World/Vessel/Walls", wnames, walls.p0 * MM, walls.p1 * MM, walls.radius * MM,
-              {"branch": (walls.branch, I), "segment": (walls.segment, I), "ring": (walls.ring, I),
+              {"branch": (walls.branch, _id_type(walls.branch)), "segment": (walls.segment, I), "ring": (walls.ring, I),
                "piece": (walls.piece, I), "kind": (walls.kind, I), "level": (walls.level, I)},
               collider=True, color=(0.95, 0.75, 0.55), material=mat)
     # ---------------------------------------------------------------- sheath + sites
@@ -235,7 +265,7 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
         _site(stage, "/World/Vessel/Sites/inlet", inlet.point * MM, t, {"node": int(inlet.node), "branch": int(inlet.branch)},
               "inlet")
     for node, e in sorted((ends or {}).items()):
-        _site(stage, f"/World/Vessel/Sites/end_{node}", np.asarray(e["point"]) * MM, e["tangent"],
+        _site(stage, f"/World/Vessel/Sites/end_{_tok(node)}", np.asarray(e["point"]) * MM, e["tangent"],
               {"node": int(node), "branch": int(e["branch"])}, e.get("role", "end"))
 
     if wire is not None and inlet is not None:
@@ -252,7 +282,7 @@ def _site(stage, path, point, z_axis, ints, role):
     x.AddOrientOp().Set(Gf.Quatf(*map(float, q)))
     p = x.GetPrim()
     for k, v in ints.items():
-        _set_attr(p, f"vascsim:{k}", int(v), Sdf.ValueTypeNames.Int)
+        _set_attr(p, f"vascsim:{k}", int(v), _id_type(v))
     _set_attr(p, "vascsim:role", str(role), Sdf.ValueTypeNames.String)
 
 

@@ -29,6 +29,21 @@ def add_arguments(p):
     p.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
 
 
+# wider than any blood vessel (an aortic aneurysm is under ~50 mm in radius): a graph with such a
+# radius is in another unit (micrometres read as mm made a metres-wide vessel without a word)
+MAX_RADIUS_MM = 100.0
+
+
+def _check_scale(graph, source):
+    from recon.errors import InputError
+
+    bid, r = max(((b.id, float(b.radii.max())) for b in graph.branches.values()), key=lambda x: x[1])
+    if r > MAX_RADIUS_MM:
+        raise InputError(f"INPUT {source}: branch {bid} has a radius of {r:.4g} mm, wider than any blood vessel "
+                         f"(> {MAX_RADIUS_MM:g} mm): the lengths are not millimetres (a graph file takes --units, "
+                         f"e.g. --units um)")
+
+
 def load_vessel(path, *, levels=2, units="mm"):
     """(graph, VesselSurface, note) from a mesh/reconstruct folder or a graph file."""
     from recon.errors import InputError
@@ -41,6 +56,7 @@ def load_vessel(path, *, levels=2, units="mm"):
         if not gpath.is_file():
             raise InputError(f"INPUT {p}: folder has no graph.json (expected the output of 'vascsim mesh')")
         graph = read_graph(gpath)
+        _check_scale(graph, p)
         objs = sorted(p.glob("surface_L*.obj"), key=lambda q: int(q.stem.split("_L")[-1]))
         lv = int(objs[-1].stem.split("_L")[-1]) if objs else levels
         params = MeshParams()
@@ -69,6 +85,7 @@ def load_vessel(path, *, levels=2, units="mm"):
     if not p.is_file():
         raise InputError(f"INPUT {p}: no such file or folder")
     graph = read_graph(p, units=units)
+    _check_scale(graph, p)
     return graph, mesh_graph(graph, levels=levels), f"meshed {p} (levels={levels})"
 
 
@@ -99,11 +116,16 @@ def run(args) -> int:
     if bad or not formats:
         raise InputError(f"--formats {args.formats!r}: expected a comma list of {', '.join(FORMATS)}")
     wire = None if str(args.wire).lower() in ("none", "off", "") else args.wire
+    if wire is not None:
+        from scenes.guidewire import wire_preset
+
+        wire_preset(wire)       # an unknown preset is refused before the input is meshed
     if args.merge_tol_mm is not None and not args.merge_tol_mm > 0:
         raise InputError(f"--merge-tol-mm {args.merge_tol_mm}: expected a positive length in mm")
-    graph, surface, note = load_vessel(args.input, levels=args.levels, units=args.units)
     params = SceneParams(proxies=ProxyParams(merge_tol_mm=args.merge_tol_mm), inlet_node=args.inlet)
+    # --out is refused (not empty, a file) before the input is read and meshed
     with staged_output_dir(args.out, force=args.force) as tmp:
+        graph, surface, note = load_vessel(args.input, levels=args.levels, units=args.units)
         rep = build_scene(graph, surface, tmp, formats=formats, wire=wire, params=params)
         rep["input"] = {"path": str(args.input), "note": note}
         (Path(tmp) / "scene_report.json").write_text(json.dumps(rep, indent=1, default=str), encoding="utf-8")
