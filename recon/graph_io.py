@@ -16,6 +16,7 @@ graph.json layout::
 from __future__ import annotations
 
 import json
+import numbers
 import os
 from pathlib import Path
 
@@ -55,13 +56,25 @@ def graph_from_dict(d: dict, *, source: str = "graph") -> VascularGraph:
         raise GraphError(f"{source}: {e}") from None
     g = VascularGraph()
     g.attrs = {k: v for k, v in d.items() if k not in ("units", "nodes", "branches")}
+
+    def _id(v, what):
+        # ids are integers: 0.2 and 0.7 would both become node 0 (and True would be 1)
+        if v is None and what == "branch id":
+            return None
+        if isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)) or \
+                isinstance(v, float) and v.is_integer():
+            if -2**63 <= int(v) < 2**63:
+                return int(v)
+        raise GraphError(f"{source}: malformed graph.json ({what} {v!r} is not a 64-bit integer)")
+
     try:
         for n in d.get("nodes", []):
-            g.add_node(np.asarray(n["position"], dtype=float) * scale, n["id"])
+            g.add_node(np.asarray(n["position"], dtype=float) * scale, _id(n["id"], "node id"))
         for b in d["branches"]:
             extra = {k: v for k, v in b.items() if k not in ("id", "source", "target", "points", "radii")}
-            g.add_branch(b["source"], b["target"], np.asarray(b["points"], dtype=float) * scale,
-                         np.asarray(b["radii"], dtype=float) * scale, b.get("id"), **extra)
+            g.add_branch(_id(b["source"], "branch source"), _id(b["target"], "branch target"),
+                         np.asarray(b["points"], dtype=float) * scale, np.asarray(b["radii"], dtype=float) * scale,
+                         _id(b.get("id"), "branch id"), **extra)
     except (KeyError, TypeError, ValueError, AttributeError) as e:     # (AttributeError: a branch not an object)
         if isinstance(e, GraphError):
             raise

@@ -290,3 +290,33 @@ def test_out_folder_and_wire_are_refused_before_the_input_is_meshed(tmp_path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and msg in err[0], err
     assert (out / "keep.txt").is_file() if not extra else not out.exists()
+
+
+@pytest.mark.parametrize("bad", [0.2, True, 1e30, "7"])
+def test_graph_json_ids_that_are_not_integers_are_refused(tmp_path, capsys, bad):
+    """Ids were cast with int(): 0.2 and 0.7 both became node 0, True became 1."""
+    doc = {"units": "mm", "nodes": [{"id": bad, "position": [0, 0, 0]}, {"id": 1, "position": [20, 0, 0]}],
+           "branches": [{"id": 0, "source": bad, "target": 1, "points": [[0, 0, 0], [20, 0, 0]], "radii": [1, 1]}]}
+    (tmp_path / "g.json").write_text(json.dumps(doc))
+    rc, _ = _scene(tmp_path, tmp_path / "g.json")
+    assert rc == 2
+    assert "g.json: malformed graph.json (node id" in _one_line_error(capsys, tmp_path)
+
+
+def test_graph_json_integral_ids_of_other_types_are_read():
+    from recon.graph_io import graph_from_dict
+
+    doc = {"nodes": [{"id": np.int64(3), "position": [0, 0, 0]}, {"id": 4.0, "position": [20, 0, 0]}],
+           "branches": [{"source": 3, "target": np.int32(4), "points": [[0, 0, 0], [20, 0, 0]], "radii": [1, 1]}]}
+    g = graph_from_dict(doc)
+    assert sorted(g.nodes) == [3, 4] and all(type(n) is int for n in g.nodes)
+
+
+def test_out_below_a_file_is_one_line(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    pts = np.linspace([0, 0, 0], [20, 0, 0], 11)
+    swc = _swc(tmp_path / "tube.swc", pts, np.full(11, 1.5))
+    rc = main(["scene", str(swc), "--out", str(tmp_path / "afile" / "scene"), "--formats", "mjcf"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "afile is a file, not a folder" in err[0], err

@@ -25,8 +25,13 @@ def staged_output_dir(out, *, force: bool = False):
         raise InputError(f"--out {out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise InputError(f"--out {out}: directory is not empty (use --force to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    except OSError as e:        # a parent that is a file, no permission, a read-only disk
+        up = next((q for q in out.parents if q.exists()), None)
+        why = f"{up} is a file, not a folder" if up is not None and not up.is_dir() else (e.strerror or str(e))
+        raise InputError(f"--out {out}: cannot create it ({why})") from None
     try:
         yield tmp
     except BaseException:
