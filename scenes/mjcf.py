@@ -48,8 +48,9 @@ second factorisation of the 160-dof chain's dense mass matrix is needed (``impli
 ``euler`` with implicit damping refactor ``M + hD`` after the solve and measure slower, see
 ``tools/bench_scene.py --levers``); the PGS solver (a wire touches the wall at a few points, so
 the dual problem is tiny, where Newton factorises a dense 160 x 160 Hessian every iteration);
-a pyramidal friction cone; contacts critically damped with a 2 ms time constant, impedance
-0.99-0.9999 over a width of a quarter of the wire radius.
+a pyramidal friction cone (walls without friction, with a frictionless wire, get condim 1: one
+constraint row a contact instead of four, see :func:`wall_condim`); contacts critically damped
+with a 2 ms time constant, impedance 0.99-0.9999 over a width of a quarter of the wire radius.
 """
 
 from __future__ import annotations
