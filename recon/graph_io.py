@@ -101,6 +101,14 @@ def write_graph_json(graph: VascularGraph, path) -> None:
 
 
 # --------------------------------------------------------------------------- SWC
+def _int_field(text: str) -> int:
+    """An SWC integer column: exact for long ids ("100000000000000001"), "3.0" accepted."""
+    try:
+        return int(text)
+    except ValueError:
+        return int(float(text))
+
+
 def read_swc(path, *, units: str = "mm") -> VascularGraph:
     """Read an SWC file (``id type x y z radius parent``) as a directed graph.
 
@@ -119,8 +127,8 @@ def read_swc(path, *, units: str = "mm") -> VascularGraph:
             if len(parts) < 7:
                 raise GraphError(f"{path}:{ln}: SWC line needs 7 columns (id type x y z radius parent), got {len(parts)}")
             try:
-                rows.append((int(float(parts[0])), int(float(parts[1])), float(parts[2]), float(parts[3]),
-                             float(parts[4]), float(parts[5]), int(float(parts[6]))))
+                rows.append((_int_field(parts[0]), _int_field(parts[1]), float(parts[2]), float(parts[3]),
+                             float(parts[4]), float(parts[5]), _int_field(parts[6])))
             except (ValueError, OverflowError):
                 raise GraphError(f"{path}:{ln}: SWC line has a non-numeric column: {line!r}") from None
             if not all(-2**63 <= v < 2**63 for v in (rows[-1][0], rows[-1][6])):
@@ -291,52 +299,82 @@ def read_vtp_centerlines(path, *, units: str = "mm", radius_array: str = "Maximu
 def merge_polylines(polylines, *, merge_tol: float = 0.5) -> VascularGraph:
     """Merge overlapping inlet-to-outlet paths into one graph with real joints.
 
-    ``polylines`` is a list of ``(points (n,3) mm, radii (n,) mm)``. A point of a
-    later path is "shared" while its distance to the graph so far is below
-    ``merge_tol * radius``. A path that starts shared (the usual inlet-to-outlet order)
-    leaves the graph at its last shared point before its first unshared one; a path that
-    ends shared (outlet-to-inlet order) joins it at its first shared point after its last
-    unshared one; one shared at both ends and not in between (a loop) does both; one
-    shared at neither end is a new tree.
+    ``polylines`` is a list of ``(points (n,3) mm, radii (n,) mm)``. The paths are first
+    turned to start where most of them meet (VMTK writes every path from its source seed:
+    a file written outlet first, or with some paths reversed, still has its inlet as the
+    root). A point of a later path is "shared" while its distance to the graph so far is
+    below ``merge_tol * radius``; each maximal run of unshared points becomes a branch from
+    the joint where it leaves the graph (or the path's start) to the joint where it rejoins
+    it (or the path's end). A run between two shared stretches (a loop) is kept unless it
+    strays for less than 4 radii (noise); a path shared nowhere is a new tree.
     """
     from scipy.spatial import cKDTree
 
     g = VascularGraph()
-    for k, (p, r) in enumerate(polylines):
-        p, r = np.asarray(p, float), np.asarray(r, float)
+    for p, r in _common_start(polylines, merge_tol):
         if not g.branches:
-            a, b = g.add_node(p[0]), g.add_node(p[-1])
-            g.add_branch(a, b, p, r)
+            g.add_branch(g.add_node(p[0]), g.add_node(p[-1]), p, r)
             continue
-        # all points of the graph so far, with (branch, index)
-        allp = np.concatenate([b.points for b in g.branches.values()])
-        tree = cKDTree(allp)
+        tree = cKDTree(np.concatenate([b.points for b in g.branches.values()]))
         dist, idx = tree.query(p)
         ref_r = np.concatenate([b.radii for b in g.branches.values()])[idx]
         shared = dist <= merge_tol * np.maximum(ref_r, r)
-        if shared.all():
-            continue  # a duplicate path
-        if not shared[0] and not shared[-1]:
-            # a new tree (separate inlet)
-            a, b = g.add_node(p[0]), g.add_node(p[-1])
-            g.add_branch(a, b, p, r)
-            continue
-        lo = int(np.argmin(shared)) if shared[0] else 0                         # first unshared point
-        hi = len(p) - 1 - int(np.argmin(shared[::-1])) if shared[-1] else len(p) - 1  # last unshared point
-        if shared[0] and shared[-1]:
-            # leaves and rejoins: a loop, unless it strays from the graph for a few radii only
-            run = p[lo - 1:hi + 2]
-            if np.linalg.norm(np.diff(run, axis=0), axis=1).sum() < 4.0 * float(r[lo - 1:hi + 2].max()):
-                continue
-        pts, rad = p[lo:hi + 1], r[lo:hi + 1]
-        a = _joint_at(g, p[lo - 1]) if shared[0] else g.add_node(p[0])
-        b = _joint_at(g, p[hi + 1]) if shared[-1] else g.add_node(p[-1])
-        if shared[0]:
-            pts, rad = np.vstack([g.nodes[a], pts]), np.concatenate([[r[lo - 1]], rad])
-        if shared[-1]:
-            pts, rad = np.vstack([pts, g.nodes[b]]), np.concatenate([rad, [r[hi + 1]]])
-        g.add_branch(a, b, pts, rad)
+        # maximal runs [lo, hi] of unshared points
+        edges = np.diff(np.r_[0, (~shared).astype(np.int8), 0])
+        for lo, hi in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0] - 1):
+            starts_shared, ends_shared = lo > 0, hi < len(p) - 1
+            if starts_shared and ends_shared:
+                # leaves and rejoins: a loop, unless it strays from the graph for a few radii only
+                seg = p[lo - 1:hi + 2]
+                if np.linalg.norm(np.diff(seg, axis=0), axis=1).sum() < 4.0 * float(r[lo - 1:hi + 2].max()):
+                    continue
+            pts, rad = p[lo:hi + 1], r[lo:hi + 1]
+            a = _joint_at(g, p[lo - 1]) if starts_shared else g.add_node(p[0])
+            b = _joint_at(g, p[hi + 1]) if ends_shared else g.add_node(p[-1])
+            if starts_shared:
+                pts, rad = np.vstack([g.nodes[a], pts]), np.concatenate([[r[lo - 1]], rad])
+            if ends_shared:
+                pts, rad = np.vstack([pts, g.nodes[b]]), np.concatenate([rad, [r[hi + 1]]])
+            g.add_branch(a, b, pts, rad)
     return g.validate()
+
+
+def _common_start(polylines, merge_tol):
+    """The paths as float arrays, turned (reversed) to start at their common source where they
+    are inlet-to-outlet paths written in either direction: every path ends at one point and
+    runs along another path from there for at least 4 radii. A file already in order, or one of
+    branch pieces that only touch at their ends (vmtkbranchextractor), is left as it is."""
+    from scipy.spatial import cKDTree
+
+    paths = [(np.asarray(p, float), np.asarray(r, float)) for p, r in polylines]
+    n = len(paths)
+    if n < 2:
+        return paths
+    ends = np.array([[p[0], p[-1]] for p, _ in paths])                 # (n, 2, 3)
+    rads = np.array([[r[0], r[-1]] for _, r in paths])
+    near_c = None
+    for k in range(n):                 # a point that is an end of every path (the first path's)
+        for side in (0, 1):
+            near = np.linalg.norm(ends - ends[k, side], axis=2) <= merge_tol * np.maximum(rads, rads[k, side])
+            if near.any(axis=1).all() and not near[:, 0].all():
+                near_c = near
+                break
+        if near_c is not None:
+            break
+    if near_c is None:
+        return paths                   # all start at one point already, or no common end
+    turned = [(p[::-1], r[::-1]) if near_c[i, 1] and not near_c[i, 0] else (p, r)
+              for i, (p, r) in enumerate(paths)]
+    # inlet-to-outlet paths overlap from their source on; branch pieces part at once
+    for i, (p, r) in enumerate(turned):
+        others = np.concatenate([q for j, (q, _) in enumerate(turned) if j != i])
+        rr = np.concatenate([q for j, (_, q) in enumerate(turned) if j != i])
+        d, idx = cKDTree(others).query(p)
+        shared = d <= merge_tol * np.maximum(rr[idx], r)
+        k = int(np.argmin(shared)) if not shared.all() else len(p) - 1
+        if np.linalg.norm(np.diff(p[:k + 1], axis=0), axis=1).sum() < 4.0 * float(r[0]):
+            return paths
+    return turned
 
 
 def _joint_at(g: VascularGraph, q) -> int:

@@ -28,8 +28,8 @@ from recon.errors import InputError
 
 from .guidewire import WireParams, wire_preset
 from .mjcf import PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, write_mjcf
-from .proxies import (ProxyParams, centerline_sections, densify_sections, junction_sections, lumen_deviation,
-                      lumen_proxies, refine_sections, ring_points, wall_proxies)
+from .proxies import (ProxyParams, centerline_sections, closed_ring_radius, densify_sections, junction_sections,
+                      lumen_deviation, lumen_proxies, refine_sections, ring_points, wall_proxies)
 
 __all__ = ["SceneParams", "build_scene", "scene_ends", "choose_inlet", "push_check", "FORMATS"]
 
@@ -200,6 +200,8 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
         j = sel[0] if i == 0 else sel[-1]
         w = max(pp.wall_radius_frac * min(wall_base.r0[j], wall_base.r1[j]), pp.wall_radius_min_mm)
         K = walls.ring_count[b]
+        # as the walls: a ring on a segment whose ends differ several-fold is fattened to close
+        w = float(closed_ring_radius(w, max(wall_base.r0[j], wall_base.r1[j]), K))
         inlet = Inlet(node=inlet_node, branch=b, point=e["point"], tangent=-e["tangent"], radius=e["radius"],
                       ring_points=ring_points(sec, i, w, K), wall_radius=float(w))
         report["inlet"] = {"node": int(inlet_node), "branch": int(b), "point_mm": e["point"].round(4).tolist(),
@@ -399,7 +401,8 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
         # the sheath: before the inlet plane and near its axis (a vessel may curve back behind it)
         sheath = proximal | ((ax <= 0) & (radial <= 3.0 * inlet.radius))
         inside = ~sheath
-        sheath &= ax >= -sheath_length_mm
+        # not yet pushed in and past the sheath's far end: outside the patient, not tested
+        sheath &= ~(proximal & (ax < -sheath_length_mm))
         for c_o, t_o, r_o in outlets:        # out through an open end: not in the vessel any more
             d_o = pts - np.asarray(c_o, float)
             a_o = d_o @ np.asarray(t_o, float)

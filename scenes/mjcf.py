@@ -56,6 +56,7 @@ with a 2 ms time constant, impedance 0.99-0.9999 over a width of a quarter of th
 from __future__ import annotations
 
 import math
+import numbers
 import weakref
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -128,8 +129,9 @@ class SceneOptions:
             raise InputError(f"cone={self.cone!r}: expected pyramidal or elliptic")
         if not (self.contact_timeconst_s > 0 and math.isfinite(self.contact_timeconst_s)):
             raise InputError(f"contact_timeconst_s={self.contact_timeconst_s!r}: expected a positive number of seconds")
-        if not (isinstance(self.wall_friction, (int, float)) and math.isfinite(self.wall_friction)
-                and self.wall_friction >= 0):
+        if isinstance(self.wall_friction, bool) or not (isinstance(self.wall_friction, numbers.Real)
+                                                         and math.isfinite(self.wall_friction)
+                                                         and self.wall_friction >= 0):
             raise InputError(f"wall_friction={self.wall_friction!r}: expected a friction coefficient >= 0")
         if self.integrator != "discrete" and self.contact_timeconst_s < 2 * self.timestep_s:
             raise InputError(f"contact_timeconst_s={self.contact_timeconst_s!r}: expected >= 2 timesteps "
@@ -313,7 +315,7 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     # takes at equal priority)
     friction = max(options.wall_friction, wire.friction if wire is not None else 0.0)
     # without friction a contact needs one constraint row, not a pyramid's four (each row costs a
-    # solve in the wire's dense metric: 1.4x the steps per second in the vmtk aorta)
+    # solve in the wire's dense metric: 1.2-1.3x the steps per second in the vmtk aorta)
     condim = wall_condim(friction)
 
     m_surface = spec.add_material(name="vessel_surface", rgba=[0.80, 0.22, 0.20, 0.35], specular=0.3,

@@ -53,7 +53,7 @@ from ._geometry import (candidate_pairs, min_capsule_clearance, point_segment_di
 
 __all__ = ["ProxyParams", "Sections", "LumenProxies", "WallProxies", "centerline_sections",
            "lumen_proxies", "wall_proxies", "lumen_deviation", "ring_metrics", "ring_points",
-           "refine_sections", "densify_sections", "junction_sections"]
+           "refine_sections", "densify_sections", "junction_sections", "closed_ring_radius"]
 
 # wall capsule kinds (``WallProxies.kind``)
 RING, DOME_TARGET, DOME_SOURCE, PATCH = 0, 1, 2, 3
@@ -636,6 +636,16 @@ def _unit_perp(t, u):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def closed_ring_radius(w, r, K: int):
+    """Capsule radius (mm) at least ``w`` with which a ring of ``K`` capsules around a lumen of
+    radius ``r`` closes, 2 (r + w) sin(pi / 2K) <= w (``w`` unchanged where it already does,
+    and for K < 4, whose rings no capsule radius closes this way)."""
+    if K < 4:                          # 2 sin(pi / 2K) >= 1 (and rounds to just below it at K = 3)
+        return w
+    sa = math.sin(0.5 * math.pi / K)
+    return np.maximum(w, 2.0 * sa * np.asarray(r, float) / (1.0 - 2.0 * sa))
+
+
 def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm: float,
                  params: ProxyParams = ProxyParams(), measure_gaps: bool = True) -> WallProxies:
     """Capsule rings around the lumen proxies, opened where other branches leave, mm.
@@ -707,8 +717,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
         # side branch starts at its parent's sample, with the parent's radius: 12 mm to 1 mm in
         # one step off an aorta), even ring_max capsules leave the ring open at the wide end;
         # fatten such a segment's capsules until its ring closes (2 (r + w) sin(pi / 2K) <= w)
-        sa = math.sin(0.5 * math.pi / K)
-        w = np.maximum(w, 2.0 * sa * np.maximum(r[ia], r[ib]) / (1.0 - 2.0 * sa))
+        w = closed_ring_radius(w, np.maximum(r[ia], r[ib]), K)
         th = 2.0 * math.pi * np.arange(K) / K
         cos, sin = np.cos(th), np.sin(th)
         for rr in (r[ia], r[ib]):

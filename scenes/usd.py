@@ -60,21 +60,22 @@ def _fits_int32(a) -> bool:
     return a.size == 0 or bool(a.min() >= -2**31 and a.max() < 2**31)
 
 
-def _id_type(a):
-    """``Int`` for ids (node, branch) that fit 32 bits, else ``Int64`` (SWC sample ids may not)."""
+def _id_type(wide: bool):
+    """The type of id attributes (node, branch): ``Int``, or ``Int64`` for a stage whose ids do not
+    all fit 32 bits (SWC sample ids may not); one type per stage, so readers see one schema."""
     from pxr import Sdf
 
-    return Sdf.ValueTypeNames.Int if _fits_int32(a) else Sdf.ValueTypeNames.Int64
+    return Sdf.ValueTypeNames.Int64 if wide else Sdf.ValueTypeNames.Int
 
 
-def _id_array(a):
-    """Ids as ``(Vt array, its type name)``: int32 where they fit, else int64."""
+def _id_array(a, wide: bool):
+    """Ids as ``(Vt array, its type name)``, int64 on a stage of wide ids, else int32."""
     from pxr import Sdf, Vt
 
     a = np.ascontiguousarray(np.asarray(a, np.int64).reshape(-1))
-    if _fits_int32(a):
-        return Vt.IntArray.FromNumpy(a.astype(np.int32)), Sdf.ValueTypeNames.IntArray
-    return Vt.Int64Array.FromNumpy(a), Sdf.ValueTypeNames.Int64Array
+    if wide:
+        return Vt.Int64Array.FromNumpy(a), Sdf.ValueTypeNames.Int64Array
+    return Vt.IntArray.FromNumpy(a.astype(np.int32)), Sdf.ValueTypeNames.IntArray
 
 
 def _tok(n) -> str:
@@ -154,6 +155,9 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
     """
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdShade
 
+    # node and branch ids beyond 32 bits (SWC sample ids) make every id attribute 64-bit
+    wide = not _fits_int32(np.r_[np.fromiter(graph.nodes, np.int64, len(graph.nodes)),
+                                 np.fromiter(graph.branches, np.int64, len(graph.branches))])
     stage = Usd.Stage.CreateInMemory() if path is None else Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
@@ -207,10 +211,10 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
                 mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.catmullClark if nm == "limit" else UsdGeom.Tokens.none)
                 lo, hi = pts.min(axis=0), pts.max(axis=0)
                 mesh.CreateExtentAttr([Gf.Vec3f(*lo), Gf.Vec3f(*hi)])
-                ids, tname = _id_array(lvl.face_branch)
+                ids, tname = _id_array(lvl.face_branch, wide)
                 fb = pv.CreatePrimvar("vascsim:faceBranch", tname, UsdGeom.Tokens.uniform)
                 fb.Set(ids)
-                ids, tname = _id_array(lvl.face_node)
+                ids, tname = _id_array(lvl.face_node, wide)
                 fn = pv.CreatePrimvar("vascsim:faceNode", tname, UsdGeom.Tokens.uniform)
                 fn.Set(ids)
         vs.SetVariantSelection("limit")
@@ -230,15 +234,15 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
         c.CreateExtentAttr([Gf.Vec3f(*lo), Gf.Vec3f(*hi)])
         c.CreatePurposeAttr(UsdGeom.Tokens.guide)
         p = c.GetPrim()
-        _set_attr(p, "vascsim:branch", int(bid), _id_type(bid))
-        _set_attr(p, "vascsim:source", int(b.source), _id_type(b.source))
-        _set_attr(p, "vascsim:target", int(b.target), _id_type(b.target))
+        _set_attr(p, "vascsim:branch", int(bid), _id_type(wide))
+        _set_attr(p, "vascsim:source", int(b.source), _id_type(wide))
+        _set_attr(p, "vascsim:target", int(b.target), _id_type(wide))
 
     I, F = Sdf.ValueTypeNames.Int, Sdf.ValueTypeNames.Double
     # ---------------------------------------------------------------- lumen proxies
     _capsules(stage, "/World/Vessel/Lumen", [f"lumen_b{_tok(b)}_s{int(s)}" for b, s in zip(lumen.branch, lumen.segment)],
               lumen.p0 * MM, lumen.p1 * MM, 0.5 * (lumen.r0 + lumen.r1) * MM,
-              {"branch": (lumen.branch, _id_type(lumen.branch)), "segment": (lumen.segment, I),
+              {"branch": (lumen.branch, _id_type(wide)), "segment": (lumen.segment, I),
                "s0": (lumen.s0, F), "s1": (lumen.s1, F), "r0": (lumen.r0, F), "r1": (lumen.r1, F)},
               purpose=UsdGeom.Tokens.guide, color=(0.25, 0.55, 0.95))
     # ---------------------------------------------------------------- wall proxies
@@ -246,7 +250,7 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
     wnames = [f"wall_b{_tok(b)}_s{int(s)}_{tag[int(k)]}{int(r)}" + (f"_l{int(lv)}" if int(k) != RING else "") + f"_p{int(pc)}"
               for b, s, k, r, lv, pc in zip(walls.branch, walls.segment, walls.kind, walls.ring, walls.level, walls.piece)]
     _capsules(stage, "/World/Vessel/Walls", wnames, walls.p0 * MM, walls.p1 * MM, walls.radius * MM,
-              {"branch": (walls.branch, _id_type(walls.branch)), "segment": (walls.segment, I), "ring": (walls.ring, I),
+              {"branch": (walls.branch, _id_type(wide)), "segment": (walls.segment, I), "ring": (walls.ring, I),
                "piece": (walls.piece, I), "kind": (walls.kind, I), "level": (walls.level, I)},
               collider=True, color=(0.95, 0.75, 0.55), material=mat)
     # ---------------------------------------------------------------- sheath + sites
@@ -263,17 +267,17 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
                   np.full(k, inlet.wall_radius * MM), {"ring": (np.arange(k), I)}, collider=True,
                   color=(0.6, 0.6, 0.65), material=mat)
         _site(stage, "/World/Vessel/Sites/inlet", inlet.point * MM, t, {"node": int(inlet.node), "branch": int(inlet.branch)},
-              "inlet")
+              "inlet", _id_type(wide))
     for node, e in sorted((ends or {}).items()):
         _site(stage, f"/World/Vessel/Sites/end_{_tok(node)}", np.asarray(e["point"]) * MM, e["tangent"],
-              {"node": int(node), "branch": int(e["branch"])}, e.get("role", "end"))
+              {"node": int(node), "branch": int(e["branch"])}, e.get("role", "end"), _id_type(wide))
 
     if wire is not None and inlet is not None:
         _guidewire(stage, wire, inlet)
     return stage
 
 
-def _site(stage, path, point, z_axis, ints, role):
+def _site(stage, path, point, z_axis, ints, role, id_type):
     from pxr import Gf, Sdf, UsdGeom
 
     x = UsdGeom.Xform.Define(stage, path)
@@ -282,7 +286,7 @@ def _site(stage, path, point, z_axis, ints, role):
     x.AddOrientOp().Set(Gf.Quatf(*map(float, q)))
     p = x.GetPrim()
     for k, v in ints.items():
-        _set_attr(p, f"vascsim:{k}", int(v), _id_type(v))
+        _set_attr(p, f"vascsim:{k}", int(v), id_type)
     _set_attr(p, "vascsim:role", str(role), Sdf.ValueTypeNames.String)
 
 

@@ -132,10 +132,39 @@ def test_outlet_to_inlet_centerlines_merge_into_one_tree():
     arms = [np.linspace([0, 0, 40], [s * 15, 0, 65], 30)[1:] for s in (1, -1)]
     fwd = _polyline_graph([np.vstack([trunk, a]) for a in arms])
     rev = _polyline_graph([np.vstack([trunk, a])[::-1] for a in arms])
-    for g in (fwd, rev):
+    paths = [np.vstack([trunk, a]) for a in arms]
+    one_reversed = _polyline_graph([paths[0][::-1], paths[1]])
+    other_reversed = _polyline_graph([paths[0], paths[1][::-1]])
+    for g in (fwd, rev, one_reversed, other_reversed):
         s = g.summary()
         assert (s["components"], s["joints"], s["ends"], s["cycles"]) == (1, 1, 3, 0), s
-    assert rev.total_length() == pytest.approx(fwd.total_length(), rel=1e-9)
+        assert g.total_length() == pytest.approx(fwd.total_length(), rel=1e-9)
+        # the inlet (the paths' common source) is the only root: the wire goes in there
+        assert [tuple(g.nodes[n]) for n in g.roots()] == [(0.0, 0.0, 0.0)]
+
+
+def test_branch_pieces_keep_their_direction():
+    """Pieces that only touch at their ends (vmtkbranchextractor's output) are not paths from a
+    common source: a trunk and two daughters meeting at the bifurcation keep the trunk's inlet as
+    the root, not the bifurcation they all share."""
+    trunk = np.linspace([0, 0, 0], [0, 0, 40], 41)
+    arms = [np.linspace([0, 0, 40], [s * 15, 0, 65], 30) for s in (1, -1)]
+    g = _polyline_graph([trunk, *arms])
+    assert [tuple(g.nodes[n]) for n in g.roots()] == [(0.0, 0.0, 0.0)]
+
+
+def test_a_path_with_two_detours_makes_two_loops_without_copying_the_trunk():
+    z = np.linspace(0, 100, 201)
+    straight = np.c_[np.zeros_like(z), np.zeros_like(z), z]
+    bump = lambda a, b: np.where((z > a) & (z < b), 5 * np.sin((z - a) / (b - a) * np.pi), 0)  # noqa: E731
+    other = np.c_[bump(20, 40) + bump(60, 80), np.zeros_like(z), z]
+    for second in (other, other[::-1]):
+        g = _polyline_graph([straight, second])
+        s = g.summary()
+        assert (s["components"], s["joints"], s["cycles"]) == (1, 4, 2), s
+        detours = sum(np.linalg.norm(np.diff(other[(z >= a) & (z <= b)], axis=0), axis=1).sum()
+                      for a, b in ((20, 40), (60, 80)))
+        assert 100 + 0.9 * detours < g.total_length() < 100 + detours + 2.0
 
 
 def test_a_centerline_that_leaves_and_rejoins_makes_a_loop():
@@ -320,3 +349,61 @@ def test_out_below_a_file_is_one_line(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "afile is a file, not a folder" in err[0], err
+
+
+def test_the_sheath_ring_closes_where_the_walls_are_fattened(tmp_path):
+    """The inlet segment runs from 12 mm to 1 mm: its wall ring is fattened until it closes, and
+    the sheath, which continues that ring backwards, is too (its 48 capsules of 0.5 mm left a
+    0.64 mm slot, wider than the 0.014" wire, while the report said the walls were closed)."""
+    from scenes.mjcf import GEOM_USER, KIND_SHEATH
+
+    rows = ["1 3 0 0 0 12 -1"] + [f"{i + 2} 3 0 0 {2.0 * (i + 1)} 1 {i + 1}" for i in range(20)]
+    (tmp_path / "taper.swc").write_text("\n".join(rows) + "\n")
+    rc, o = _scene(tmp_path, tmp_path / "taper.swc", "--wire", "0.014")
+    assert rc == 0
+    m = mujoco.MjModel.from_xml_path(str(o / "scene.xml"))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    sh = np.nonzero(m.geom_user[:, GEOM_USER.index("kind")] == KIND_SHEATH)[0]
+    assert len(sh) >= 8
+    c = d.geom_xpos[sh]
+    axis = d.geom_xmat[sh[0]].reshape(3, 3)[:, 2]
+    rel = c - c.mean(axis=0)
+    ring_r = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1).mean()
+    w = m.geom_size[sh, 0].min()
+    # neighbouring capsules of the ring overlap or touch: no slot between them
+    assert 2.0 * ring_r * np.sin(np.pi / len(sh)) <= 2.0 * w + 1e-9
+
+
+def test_closing_a_ring_of_three_capsules_is_not_tried():
+    from scenes.proxies import closed_ring_radius
+
+    assert closed_ring_radius(0.5, 1.0, 3) == 0.5
+    assert closed_ring_radius(0.5, 1.0, 48) == 0.5
+    assert closed_ring_radius(0.5, 12.0, 48) > 0.5
+
+
+def test_a_missing_input_makes_no_output_folders(tmp_path, capsys):
+    out = tmp_path / "deep" / "a" / "scene"
+    assert main(["scene", str(tmp_path / "missing.swc"), "--out", str(out), "--formats", "mjcf"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert not (tmp_path / "deep").exists()
+
+
+def test_long_swc_ids_stay_distinct(tmp_path):
+    pts = np.linspace([0, 0, 0], [30, 0, 0], 16)
+    g = read_graph(_swc(tmp_path / "long.swc", pts, np.full(16, 2.0), ids=[10**17 + i for i in range(16)]))
+    assert sorted(g.nodes) == [10**17, 10**17 + 15]
+
+
+def test_usd_id_attributes_have_one_type_per_stage(tmp_path):
+    from pxr import Usd
+
+    pts = np.linspace([0, 0, 0], [30, 0, 0], 16)
+    _swc(tmp_path / "mixed.swc", pts, np.full(16, 2.0), ids=[1] + [10**12 + i for i in range(15)])
+    o = tmp_path / "scene"
+    assert main(["scene", str(tmp_path / "mixed.swc"), "--out", str(o), "--formats", "mjcf,usd"]) == 0
+    st = Usd.Stage.Open(str(o / "scene.usda"))
+    types = {str(p.GetAttribute("vascsim:node").GetTypeName()) for p in st.Traverse()
+             if p.GetAttribute("vascsim:node")}
+    assert types == {"int64"}

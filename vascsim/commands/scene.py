@@ -34,14 +34,15 @@ def add_arguments(p):
 MAX_RADIUS_MM = 100.0
 
 
-def _check_scale(graph, source):
+def _check_scale(graph, source, *, folder=False):
     from recon.errors import InputError
 
     bid, r = max(((b.id, float(b.radii.max())) for b in graph.branches.values()), key=lambda x: x[1])
     if r > MAX_RADIUS_MM:
+        fix = ("its graph.json's 'units' is wrong (e.g. \"um\")" if folder else
+               "a graph file takes --units, e.g. --units um")
         raise InputError(f"INPUT {source}: branch {bid} has a radius of {r:.4g} mm, wider than any blood vessel "
-                         f"(> {MAX_RADIUS_MM:g} mm): the lengths are not millimetres (a graph file takes --units, "
-                         f"e.g. --units um)")
+                         f"(> {MAX_RADIUS_MM:g} mm): the lengths are not millimetres ({fix})")
 
 
 def load_vessel(path, *, levels=2, units="mm"):
@@ -56,7 +57,7 @@ def load_vessel(path, *, levels=2, units="mm"):
         if not gpath.is_file():
             raise InputError(f"INPUT {p}: folder has no graph.json (expected the output of 'vascsim mesh')")
         graph = read_graph(gpath)
-        _check_scale(graph, p)
+        _check_scale(graph, p, folder=True)
         objs = sorted(p.glob("surface_L*.obj"), key=lambda q: int(q.stem.split("_L")[-1]))
         lv = int(objs[-1].stem.split("_L")[-1]) if objs else levels
         params = MeshParams()
@@ -123,6 +124,8 @@ def run(args) -> int:
     if args.merge_tol_mm is not None and not args.merge_tol_mm > 0:
         raise InputError(f"--merge-tol-mm {args.merge_tol_mm}: expected a positive length in mm")
     params = SceneParams(proxies=ProxyParams(merge_tol_mm=args.merge_tol_mm), inlet_node=args.inlet)
+    if not Path(args.input).exists():     # before --out's folders are made
+        raise InputError(f"INPUT {args.input}: no such file or folder")
     # --out is refused (not empty, a file) before the input is read and meshed
     with staged_output_dir(args.out, force=args.force) as tmp:
         graph, surface, note = load_vessel(args.input, levels=args.levels, units=args.units)
