@@ -365,8 +365,9 @@ def _common_start(polylines, merge_tol):
         return paths                   # all start at one point already, or no common end
     turned = [(p[::-1], r[::-1]) if near_c[i, 1] and not near_c[i, 0] else (p, r)
               for i, (p, r) in enumerate(paths)]
-    # inlet-to-outlet paths overlap from their source on; branch pieces part at once
-    for i, (p, r) in enumerate(turned):
+    # inlet-to-outlet paths overlap from their source on; branch pieces part at once (the first
+    # few paths tell: each check builds a tree of the others' points)
+    for i, (p, r) in enumerate(turned[:8]):
         others = np.concatenate([q for j, (q, _) in enumerate(turned) if j != i])
         rr = np.concatenate([q for j, (_, q) in enumerate(turned) if j != i])
         d, idx = cKDTree(others).query(p)
