@@ -28,8 +28,8 @@ from recon.errors import InputError
 
 from .guidewire import WireParams, wire_preset
 from .mjcf import PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, write_mjcf
-from .proxies import (ProxyParams, centerline_sections, closed_ring_radius, densify_sections, junction_sections,
-                      lumen_deviation, lumen_proxies, refine_sections, ring_points, wall_proxies)
+from .proxies import (ProxyParams, centerline_sections, densify_sections, junction_sections, lumen_deviation,
+                      lumen_proxies, refine_sections, ring_points, wall_proxies, wall_radius)
 
 __all__ = ["SceneParams", "build_scene", "scene_ends", "choose_inlet", "push_check", "FORMATS"]
 
@@ -198,10 +198,8 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
         i = 0 if e["side"] == "source" else len(sec.s) - 1
         sel = np.nonzero(wall_base.branch == b)[0]
         j = sel[0] if i == 0 else sel[-1]
-        w = max(pp.wall_radius_frac * min(wall_base.r0[j], wall_base.r1[j]), pp.wall_radius_min_mm)
         K = walls.ring_count[b]
-        # as the walls: a ring on a segment whose ends differ several-fold is fattened to close
-        w = float(closed_ring_radius(w, max(wall_base.r0[j], wall_base.r1[j]), K))
+        w = float(wall_radius(wall_base.r0[j], wall_base.r1[j], K, pp))      # (the walls' own rule)
         inlet = Inlet(node=inlet_node, branch=b, point=e["point"], tangent=-e["tangent"], radius=e["radius"],
                       ring_points=ring_points(sec, i, w, K), wall_radius=float(w))
         report["inlet"] = {"node": int(inlet_node), "branch": int(b), "point_mm": e["point"].round(4).tolist(),

@@ -53,7 +53,8 @@ from ._geometry import (candidate_pairs, min_capsule_clearance, point_segment_di
 
 __all__ = ["ProxyParams", "Sections", "LumenProxies", "WallProxies", "centerline_sections",
            "lumen_proxies", "wall_proxies", "lumen_deviation", "ring_metrics", "ring_points",
-           "refine_sections", "densify_sections", "junction_sections", "closed_ring_radius"]
+           "refine_sections", "densify_sections", "junction_sections", "closed_ring_radius",
+           "base_wall_radius", "wall_radius"]
 
 # wall capsule kinds (``WallProxies.kind``)
 RING, DOME_TARGET, DOME_SOURCE, PATCH = 0, 1, 2, 3
@@ -636,6 +637,18 @@ def _unit_perp(t, u):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def base_wall_radius(ra, rb, params: ProxyParams):
+    """Wall capsule radius (mm) of a segment with end radii ``ra``, ``rb`` before its ring is
+    closed: ``wall_radius_frac`` of the narrower end, at least ``wall_radius_min_mm``."""
+    return np.maximum(params.wall_radius_frac * np.minimum(ra, rb), params.wall_radius_min_mm)
+
+
+def wall_radius(ra, rb, K: int, params: ProxyParams):
+    """Wall capsule radius (mm) of a segment's ring of ``K`` capsules (:func:`base_wall_radius`,
+    fattened where the ring would stay open at the wider end: :func:`closed_ring_radius`)."""
+    return closed_ring_radius(base_wall_radius(ra, rb, params), np.maximum(ra, rb), K)
+
+
 def closed_ring_radius(w, r, K: int):
     """Capsule radius (mm) at least ``w`` with which a ring of ``K`` capsules around a lumen of
     radius ``r`` closes, 2 (r + w) sin(pi / 2K) <= w (``w`` unchanged where it already does,
@@ -710,14 +723,14 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
         ia, ib = lumen.sec0[sel], lumen.sec1[sel]
         segs = lumen.sec0[sel]          # provenance: cross-section index where the run starts
         s0, s1 = lumen.s0[sel], lumen.s1[sel]
-        w = np.maximum(params.wall_radius_frac * np.minimum(r[ia], r[ib]), params.wall_radius_min_mm)
+        w = base_wall_radius(r[ia], r[ib], params)
         K = _ring_count(np.concatenate([r[ia], r[ib]]), np.concatenate([w, w]), params, probe)
         ring_count[bid] = K
         # w follows a segment's narrower end: where its ends differ several-fold in radius (an SWC
         # side branch starts at its parent's sample, with the parent's radius: 12 mm to 1 mm in
         # one step off an aorta), even ring_max capsules leave the ring open at the wide end;
-        # fatten such a segment's capsules until its ring closes (2 (r + w) sin(pi / 2K) <= w)
-        w = closed_ring_radius(w, np.maximum(r[ia], r[ib]), K)
+        # such a segment's capsules are fattened until its ring closes (2 (r + w) sin(pi / 2K) <= w)
+        w = wall_radius(r[ia], r[ib], K, params)
         th = 2.0 * math.pi * np.arange(K) / K
         cos, sin = np.cos(th), np.sin(th)
         for rr in (r[ia], r[ib]):
@@ -777,7 +790,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
                      pieces["ring"], pieces["piece"], pieces["kind"], pieces["level"], ring_count, report)
     if measure_gaps:
         q, wq, bq, sq = _junction_samples(wp, lumen, pieces["cut_segments"], end_caps, open_ends)
-        clear = min_capsule_clearance(q, wp.p0, wp.p1, wp.radius, reach=2.0 * probe, chunk=20_000)
+        clear = _wall_clearance(q, wp, probe)
         if params.patch_clearance_frac is not None:
             target = params.patch_clearance_frac * probe
             c, rs, pb, clear, left = _patch_gaps(q, sq, bq, wq, clear, target, params.max_patches)
@@ -959,8 +972,13 @@ def _junction_samples(walls: WallProxies, lumen: LumenProxies, cut_segments, end
 def _junction_gaps(walls: WallProxies, lumen: LumenProxies, cut_segments, end_caps, probe, open_ends=()) -> dict:
     """Largest wall gap near junctions (:func:`_junction_samples`, then :func:`_gap_report`)."""
     q, _, bq, _ = _junction_samples(walls, lumen, cut_segments, end_caps, open_ends)
-    clear = min_capsule_clearance(q, walls.p0, walls.p1, walls.radius, reach=2.0 * probe, chunk=20_000)
-    return _gap_report(q, bq, clear, probe)
+    return _gap_report(q, bq, _wall_clearance(q, walls, probe), probe)
+
+
+def _wall_clearance(q, walls: WallProxies, probe):
+    """Clearance of each sample from the wall capsules, looked at within ``2 * probe`` (a wider
+    clearance is a gap the instrument passes: no need to look further)."""
+    return min_capsule_clearance(q, walls.p0, walls.p1, walls.radius, reach=2.0 * probe, chunk=20_000)
 
 
 def _gap_report(q, bq, clear, probe) -> dict:
