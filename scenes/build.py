@@ -256,7 +256,7 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
             # coarse --merge-tol-mm cuts its bends by up to that tolerance
             vessel = lumen if pp.merge_tol_mm is None and pp.merge_tol_frac is None else lumen_proxies(sections)
             pc = push_check(model, vessel, inlet, wp, steps=params.push_steps, speed_m_s=params.push_speed_m_s,
-                            outlets=outlets, sheath_length_mm=params.sheath_length_mm)
+                            outlets=outlets, sheath_length_mm=params.sheath_length_mm, graph=g)
             report["push"] = pc
         if "png" in formats:
             from .render import render_png
@@ -333,8 +333,54 @@ def _final_name(out: Path) -> str:
     return (m.group(1) if m else out.name.strip(".")) or "scene"
 
 
+def path_distances(graph, lumen, inlet_node) -> np.ndarray:
+    """Length of the shortest path along the centrelines from ``inlet_node`` to each end of every
+    lumen proxy, ``(n, 2)`` mm (``inf`` where the proxy's vessel is not connected to the inlet).
+
+    Branch lengths are the proxies' arc lengths; the path may run against the flow (a wire
+    pushed up a loop's far side)."""
+    import heapq
+
+    length = {}
+    for b, s1 in zip(lumen.branch.tolist(), lumen.s1.tolist()):
+        length[b] = max(length.get(b, 0.0), s1)
+    adj = {}
+    for b, L in length.items():
+        br = graph.branches[b]
+        adj.setdefault(br.source, []).append((br.target, L))
+        adj.setdefault(br.target, []).append((br.source, L))
+    dist = {inlet_node: 0.0}
+    heap = [(0.0, inlet_node)]
+    while heap:
+        d, n = heapq.heappop(heap)
+        if d > dist.get(n, np.inf):
+            continue
+        for m, L in adj.get(n, ()):
+            if d + L < dist.get(m, np.inf):
+                dist[m] = d + L
+                heapq.heappush(heap, (d + L, m))
+    src = np.array([dist.get(graph.branches[b].source, np.inf) for b in lumen.branch.tolist()])
+    tgt = np.array([dist.get(graph.branches[b].target, np.inf) for b in lumen.branch.tolist()])
+    L = np.array([length[b] for b in lumen.branch.tolist()])
+    s = np.stack([lumen.s0, lumen.s1], axis=1)
+    return np.minimum(src[:, None] + s, tgt[:, None] + (L[:, None] - s))
+
+
+def tip_progress(point, lumen, dist) -> float:
+    """Centreline distance from the inlet of the point of the lumen nearest ``point`` (mm):
+    the proxy whose surface is nearest, its axis parameter interpolated between ``dist`` (from
+    :func:`path_distances`) of its two ends."""
+    x = np.asarray(point, float)
+    ab = lumen.p1 - lumen.p0
+    den = np.einsum("ij,ij->i", ab, ab)
+    u = np.clip(np.einsum("ij,ij->i", x - lumen.p0, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    gap = np.linalg.norm(x - (lumen.p0 + u[:, None] * ab), axis=1) - (lumen.r0 + u * (lumen.r1 - lumen.r0))
+    j = int(np.argmin(gap))
+    return float(dist[j, 0] + u[j] * (dist[j, 1] - dist[j, 0]))
+
+
 def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, speed_m_s=0.02,
-               check_every=20, outlets=(), sheath_length_mm=None) -> dict:
+               check_every=20, outlets=(), sheath_length_mm=None, graph=None) -> dict:
     """Push the wire from the inlet and check that it stays in the lumen (plain MuJoCo).
 
     Every ``check_every`` steps the wire's axis points past the inlet plane are tested against
@@ -349,7 +395,12 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
     are not tested (``outside_through_outlet`` says whether any did).
     Returns steps/s (wall clock of the stepping alone), tip advance, the largest excursion of an
     axis point beyond the lumen (mm; in the sheath: beyond the inlet radius) and whether, in the
-    vessel, it stayed within one wire radius of the lumen.
+    vessel, it stayed within one wire radius of the lumen. How far the wire got: ``pushed_mm``
+    (the push joint's travel) and, with ``graph`` (whose branches the lumen proxies are of),
+    ``tip_path_mm``, the tip's progress along the centrelines from the inlet (:func:`tip_progress`)
+    since the start, and ``tip_path_per_push``, their ratio (about 1 where the wire follows its
+    push, near 0 where it stalls or buckles; ``tip_advance_mm`` along the inlet's tangent means
+    little once the vessel bends).
     """
     import mujoco
 
@@ -371,6 +422,9 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
     worst, worst_sheath = -np.inf, -np.inf
     mujoco.mj_forward(model, data)
     tip0 = data.site_xpos[model.site("wire/wire_tip").id].copy()
+    dist = path_distances(graph, lumen, inlet.node) if graph is not None else None
+    path0 = tip_progress(tip0 * 1e3, lumen, dist) if dist is not None else None
+    q0 = float(data.qpos[push_q])
     elapsed = 0.0
     stable = True
     left = False
@@ -415,9 +469,16 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
             worst_sheath = max(worst_sheath, float((radial[sheath] - inlet.radius).max()))
     tip1 = data.site_xpos[model.site("wire/wire_tip").id]
     rad = 0.5 * wire.outer_diameter_mm
+    pushed = (float(data.qpos[push_q]) - q0) * 1e3
+    progress = {}
+    if dist is not None and np.all(np.isfinite(tip1)):
+        path = tip_progress(tip1 * 1e3, lumen, dist) - path0
+        progress = {"tip_path_mm": round(path, 3),
+                    "tip_path_per_push": round(path / pushed, 3) if pushed > 1e-6 else None}
     return {"steps": done, "steps_per_second": round(done / max(elapsed, 1e-9), 1),
             "simulated_seconds": round(done * model.opt.timestep, 4),
-            "push_speed_m_s": speed_m_s, "tip_advance_mm": round(float((tip1 - tip0) @ t) * 1e3, 3),
+            "push_speed_m_s": speed_m_s, "pushed_mm": round(pushed, 3), **progress,
+            "tip_advance_mm": round(float((tip1 - tip0) @ t) * 1e3, 3),
             "tip_travel_mm": round(float(np.linalg.norm(tip1 - tip0)) * 1e3, 3),
             "max_excursion_mm": round(worst, 4), "max_excursion_sheath_mm": round(worst_sheath, 4),
             "stable": stable, "inside": bool(stable and worst <= rad), "tolerance_mm": rad,

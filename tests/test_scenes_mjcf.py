@@ -102,6 +102,41 @@ def test_pushed_wire_stays_in_the_lumen(make, wire, tmp_path):
     # every axis point past the inlet stayed within one wire radius of the lumen proxy union
     assert p["max_excursion_mm"] <= p["tolerance_mm"]
     assert p["inside"]
+    # the tip followed its push along the centrelines (tube, Y and loop have no stalling bend);
+    # the push joint ran at up to the commanded 20 mm/s (less where the walls hold the wire back)
+    assert 15.0 < p["pushed_mm"] <= 30.0 + 1e-6
+    assert p["tip_path_per_push"] > 0.85
+
+
+def test_path_distances_run_along_the_graph_both_ways():
+    """Centreline distance from the inlet: along a branch from either of its nodes, whichever is
+    nearer (a loop's far side is reached against the flow); not connected: infinite."""
+    from recon.graph import VascularGraph
+    from scenes.build import path_distances, tip_progress
+    from scenes.proxies import centerline_sections, lumen_proxies
+
+    g = VascularGraph()
+    for n, p in enumerate([(0, 0, 0), (10, 0, 0), (20, 5, 0), (20, -5, 0), (50, 50, 0), (60, 50, 0)]):
+        g.add_node(p, n)
+    line = lambda a, b, k=11: np.linspace(a, b, k)           # noqa: E731
+    g.add_branch(0, 1, line((0, 0, 0), (10, 0, 0)), np.full(11, 1.0))
+    g.add_branch(1, 2, line((10, 0, 0), (20, 5, 0)), np.full(11, 0.8))
+    g.add_branch(3, 1, line((20, -5, 0), (10, 0, 0)), np.full(11, 0.8))       # flows into node 1
+    g.add_branch(4, 5, line((50, 50, 0), (60, 50, 0)), np.full(11, 1.0))      # another tree
+    lumen = lumen_proxies(centerline_sections(g.validate()))
+    d = path_distances(g, lumen, 0)
+    side = float(np.hypot(10, 5))
+    for j in range(len(lumen)):
+        if lumen.branch[j] == 2:        # from node 3 (source) to node 1: measured from node 1
+            np.testing.assert_allclose(d[j], 10.0 + side - np.array([lumen.s0[j], lumen.s1[j]]), atol=1e-9)
+        elif lumen.branch[j] == 3:
+            assert np.all(np.isinf(d[j]))
+        else:
+            a = {0: 0.0, 1: 10.0}[int(lumen.branch[j])]
+            np.testing.assert_allclose(d[j], a + np.array([lumen.s0[j], lumen.s1[j]]), atol=1e-9)
+    # a point beside the middle of branch 1 is 10 + side / 2 from the inlet
+    mid = 0.5 * (np.array([10.0, 0, 0]) + np.array([20.0, 5, 0])) + np.array([0.1, -0.2, 0.3])
+    assert tip_progress(mid, lumen, d) == pytest.approx(10.0 + 0.5 * side, abs=0.3)
 
 
 def test_a_wire_leaving_through_the_outlet_is_not_an_escape(shared_data, tmp_path):

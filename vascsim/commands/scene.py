@@ -142,6 +142,9 @@ def run(args) -> int:
     if "push" in rep:
         summary["steps_per_second"] = rep["push"]["steps_per_second"]
         summary["push_inside"] = rep["push"]["inside"]
+        if "tip_path_mm" in rep["push"]:
+            summary["push_tip_path_mm"] = rep["push"]["tip_path_mm"]
+            summary["push_mm"] = rep["push"]["pushed_mm"]
     if "usd" in rep:
         summary["usd_validation_errors"] = rep["usd"]["validation_error_count"]
     print(json.dumps(summary), file=sys.stdout)
