@@ -59,6 +59,13 @@ class WireParams:
     density_kg_m3 : float
     friction : float
         Sliding friction coefficient against the wall (hydrophilic coatings: ~0.05-0.1).
+    tip_friction : float or None
+        The soft tip's coefficient (None: ``friction``). The presets' tips are hydrophilic-coated,
+        as most angled and neurovascular wires' are (wet: ~0.01-0.05), and modelled frictionless
+        (0): a tip contact is then one constraint row instead of a friction pyramid's four, and
+        the tip is where a wire pressed on a wall touches most (73 % of the contacts of the
+        0.035" wire pushed up the vmtk aorta). In a scene, tip contacts take this coefficient
+        whatever the walls' (see :func:`guidewire_spec`'s ``tip_contact``).
     joint : str
         ``"hinge"`` (two perpendicular hinges per joint, the default: no twist, so rotation at the
         inlet reaches the tip at once, and 2 instead of 3 degrees of freedom per joint, which
@@ -90,6 +97,7 @@ class WireParams:
     tip_angle_deg: float = 30.0
     density_kg_m3: float = 6450.0
     friction: float = 0.1
+    tip_friction: float | None = None
     joint: str = "hinge"
     damping_time_s: float = 0.05
     push_speed_max_m_s: float = 0.05
@@ -117,8 +125,12 @@ class WireParams:
             raise InputError(f"wire {self.name!r}: insert_mm={self.insert_mm!r}, expected 0 <= insert <= length")
         if not (0 <= self.tip_angle_deg <= 180):
             raise InputError(f"wire {self.name!r}: tip_angle_deg={self.tip_angle_deg!r}, expected 0..180")
-        if not (self.friction >= 0):
-            raise InputError(f"wire {self.name!r}: friction={self.friction!r}, expected >= 0")
+        for f in ("friction", "tip_friction"):
+            v = getattr(self, f)
+            if v is None and f == "tip_friction":
+                continue
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"wire {self.name!r}: {f}={v!r}, expected a friction coefficient >= 0")
         if self.segment_length_mm < self.outer_diameter_mm:
             raise InputError(
                 f"wire {self.name!r}: segment length {self.segment_length_mm:.3g} mm is shorter than the "
@@ -139,6 +151,11 @@ class WireParams:
     def bending_stiffness_nm2(self) -> float:
         """Shaft EI, N m^2."""
         return self.youngs_modulus_gpa * 1e9 * self.second_moment_m4
+
+    @property
+    def tip_friction_value(self) -> float:
+        """The soft tip's friction coefficient (``tip_friction``, or ``friction`` when None)."""
+        return float(self.friction if self.tip_friction is None else self.tip_friction)
 
     @property
     def tip_segments(self) -> int:
@@ -184,15 +201,15 @@ WIRE_PRESETS: dict[str, WireParams] = {
     # neurovascular / coronary: 0.014" = 0.3556 mm
     "0.014": WireParams("0.014", outer_diameter_mm=0.014 * INCH_MM, length_mm=160.0, segments=80,
                         tip_length_mm=6.0, tip_angle_deg=45.0, tip_stiffness_ratio=0.05,
-                        push_force_max_n=0.2),
+                        tip_friction=0.0, push_force_max_n=0.2),
     # peripheral: 0.018" = 0.4572 mm
     "0.018": WireParams("0.018", outer_diameter_mm=0.018 * INCH_MM, length_mm=200.0, segments=80,
                         tip_length_mm=10.0, tip_angle_deg=45.0, tip_stiffness_ratio=0.05,
-                        push_force_max_n=0.4),
+                        tip_friction=0.0, push_force_max_n=0.4),
     # aortic / general: 0.035" = 0.889 mm (angled hydrophilic wire)
     "0.035": WireParams("0.035", outer_diameter_mm=0.035 * INCH_MM, length_mm=300.0, segments=80,
                         tip_length_mm=30.0, tip_angle_deg=45.0, tip_stiffness_ratio=0.02,
-                        push_force_max_n=1.0),
+                        tip_friction=0.0, push_force_max_n=1.0),
 }
 
 
@@ -215,7 +232,7 @@ WIRE_GROUP = 1
 WIRE_CONTYPE, WIRE_CONAFFINITY = 1, 2
 
 
-def guidewire_spec(wire: WireParams, *, prefix: str = "wire"):
+def guidewire_spec(wire: WireParams, *, prefix: str = "wire", tip_contact: dict | None = None):
     """A standalone :class:`mujoco.MjSpec` with the guidewire along +z from the origin, metres.
 
     Names: bodies ``{prefix}_base``, ``{prefix}_seg{i}`` (``i`` = 1..n-1), joints ``{prefix}_push``
@@ -223,6 +240,12 @@ def guidewire_spec(wire: WireParams, *, prefix: str = "wire"):
     geoms ``{prefix}_geom{i}``, site ``{prefix}_tip``, actuators ``{prefix}_push`` and
     ``{prefix}_spin`` (velocity servos: ctrl in m/s and rad/s). Attach it into a scene with
     ``scene_spec.attach(guidewire_spec(w), frame=frame)`` where the frame's +z is the inlet tangent.
+
+    The tip geoms have the friction ``wire.tip_friction_value``, and contact dimension 1 where it
+    is 0. ``tip_contact`` (``priority``, ``solref``, ``solimp``; a scene's, see
+    :func:`scenes.mjcf.tip_contact`) makes them outrank the walls, so that a tip contact takes
+    the tip's friction and condim, with the walls' stiffness; without it, or where the tip's
+    friction is the shaft's, the walls decide every wire contact.
     """
     import mujoco
 
@@ -237,12 +260,19 @@ def guidewire_spec(wire: WireParams, *, prefix: str = "wire"):
     mat = spec.add_material(name=f"{prefix}_mat", rgba=[0.15, 0.15, 0.17, 1.0], specular=0.6, shininess=0.6)
     tipmat = spec.add_material(name=f"{prefix}_tipmat", rgba=[0.85, 0.55, 0.1, 1.0], specular=0.6)
 
+    own_tip = wire.tip_friction_value != wire.friction
+
     def geom(body, i, tip):
+        mu = wire.tip_friction_value if tip else wire.friction
+        kw = {}
+        if tip and own_tip and tip_contact is not None:
+            kw = dict(priority=int(tip_contact["priority"]), solref=list(tip_contact["solref"]),
+                      solimp=list(tip_contact["solimp"]))
         return body.add_geom(
             name=f"{prefix}_geom{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, l],
-            size=[rad, 0, 0], density=wire.density_kg_m3, friction=[wire.friction, 0.005, 0.0001],
-            condim=3, contype=WIRE_CONTYPE, conaffinity=WIRE_CONAFFINITY, group=WIRE_GROUP,
-            material=(tipmat if tip else mat).name, info=f"guidewire segment {i}")
+            size=[rad, 0, 0], density=wire.density_kg_m3, friction=[mu, 0.005, 0.0001],
+            condim=3 if mu > 0 else 1, contype=WIRE_CONTYPE, conaffinity=WIRE_CONAFFINITY, group=WIRE_GROUP,
+            material=(tipmat if tip else mat).name, info=f"guidewire segment {i}{' (tip)' if tip else ''}", **kw)
 
     base = spec.worldbody.add_body(name=f"{prefix}_base", pos=[0, 0, 0], info="guidewire base segment 0")
     # push/pull and rotation at the inlet: the whole wire slides and spins about the tangent

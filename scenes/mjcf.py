@@ -38,7 +38,10 @@ contact takes the walls' ``solref``/``solimp`` as :class:`SceneOptions` sets the
 priority MuJoCo would average them with the wire geoms' defaults (solref 0.02 s, solimp
 0.9-0.95), a contact about five times softer, in which the light tip of a wire sank past the
 lumen by more than its radius. Their friction is the larger of ``wall_friction`` and the wire's
-(what MuJoCo takes at equal priority).
+(what MuJoCo takes at equal priority). A wire whose soft tip has a friction of its own
+(``WireParams.tip_friction``; the presets' hydrophilic tips are frictionless) has tip geoms of
+priority 2 with the walls' solref/solimp (:func:`tip_contact`): a tip contact takes the tip's
+coefficient, and a frictionless one is a single constraint row (condim 1).
 
 Options (:class:`SceneOptions`) are tuned for a thin, light, stiff wire in a rigid vessel:
 1 ms steps (real time at 1000 steps/s); MuJoCo's ``discrete`` integrator, which solves the
@@ -70,12 +73,14 @@ from .guidewire import WireParams, guidewire_spec
 from .proxies import DOME_SOURCE, DOME_TARGET, PATCH, RING, LumenProxies, WallProxies
 
 __all__ = ["SceneOptions", "Inlet", "build_mjcf_spec", "write_mjcf", "compare_models",
-           "GEOM_USER", "WALL_GROUP", "LUMEN_GROUP", "SURFACE_GROUP", "WALL_PRIORITY"]
+           "GEOM_USER", "WALL_GROUP", "LUMEN_GROUP", "SURFACE_GROUP", "WALL_PRIORITY", "TIP_PRIORITY",
+           "tip_contact", "wall_condim"]
 
 MM = 1e-3
 SURFACE_GROUP, WALL_GROUP, LUMEN_GROUP = 0, 3, 4
 WALL_CONTYPE, WALL_CONAFFINITY = 2, 1       # collides with the wire (contype 1, conaffinity 2) only
 WALL_PRIORITY = 1                           # above the wire's 0: wall contact parameters apply as set
+TIP_PRIORITY = 2                            # a tip with its own friction outranks the walls (tip_contact)
 GEOM_USER = ("kind", "branch", "segment", "ring", "piece", "level")
 KIND_WALL, KIND_LUMEN, KIND_SHEATH, KIND_SURFACE = 1, 2, 3, 4
 SHEATH = 3
@@ -158,6 +163,17 @@ class SceneOptions:
         if s[2] is None:
             s[2] = 0.25 * wire_radius_m
         return s
+
+
+def tip_contact(options: SceneOptions, wire: WireParams) -> dict | None:
+    """Contact parameters that make the guidewire's tip geoms outrank the walls
+    (``priority`` ``TIP_PRIORITY``) with the walls' stiffness (``solref``, ``solimp``), so that a
+    tip contact takes the tip's own friction (:attr:`WireParams.tip_friction`; frictionless tips
+    make one-row contacts); None where the tip's friction is the shaft's."""
+    if wire.tip_friction_value == wire.friction:
+        return None
+    return {"priority": TIP_PRIORITY, "solref": [options.contact_timeconst_s, options.contact_dampratio],
+            "solimp": options.wall_solimp(0.5 * wire.outer_diameter_mm * MM)}
 
 
 def wall_condim(friction: float) -> int:
@@ -456,7 +472,7 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         t = t / np.linalg.norm(t)
         base = np.asarray(inlet.point, float) - (wire.length_mm - wire.insert_mm) * t
         frame = spec.worldbody.add_frame(name="wire_mount", pos=(base * MM).tolist(), quat=_frame_quat(t))
-        spec.attach(guidewire_spec(wire), frame=frame, prefix="wire/")
+        spec.attach(guidewire_spec(wire, tip_contact=tip_contact(options, wire)), frame=frame, prefix="wire/")
 
     if surface_vertices is not None and len(surface_vertices):
         _add_overview_camera(spec, np.asarray(surface_vertices, float) * MM)

@@ -5,6 +5,8 @@ Stage layout (``defaultPrim`` = ``/World``)::
     /World                         Xform
       PhysicsScene                 UsdPhysics.Scene (gravity)
       Looks/WallPhysics            physics material of the walls (friction)
+      Looks/WirePhysics,           physics materials of the guidewire's shaft and soft tip (the
+            WireTipPhysics         presets' hydrophilic tips: friction 0), bound to its capsules
       Vessel                       Xform, vascsim:* graph summary
         Surface                    Mesh; variant set "refinement": "limit" = the quad base mesh
                                    with subdivisionScheme catmullClark (viewers draw the limit
@@ -17,7 +19,7 @@ Stage layout (``defaultPrim`` = ``/World``)::
         Sites/inlet, end_<node>    Xform, vascsim:node/branch/role
       Guidewire                    Xform + UsdPhysics.ArticulationRootAPI
         carriage                   rigid body moved by a prismatic joint (linear drive: push)
-        seg_<i>                    rigid bodies (MassAPI) with a Capsule collider
+        seg_<i>                    rigid bodies (MassAPI) with a Capsule collider (geom)
         joints/push                PrismaticJoint world -> carriage (axis Z of the inlet frame)
         joints/spin                RevoluteJoint carriage -> seg_0 (angular drive: rotation)
         joints/bend_<i>            D6 joints seg_<i-1> -> seg_<i>: translations and twist locked,
@@ -292,7 +294,7 @@ def _site(stage, path, point, z_axis, ints, role, id_type):
 
 def _guidewire(stage, wire, inlet):
     """Rigid-body chain with physics joints; the same model as :func:`scenes.guidewire.guidewire_spec`."""
-    from pxr import Gf, Sdf, UsdGeom, UsdPhysics
+    from pxr import Gf, Sdf, UsdGeom, UsdPhysics, UsdShade
 
     t = np.asarray(inlet.tangent, float)
     t /= np.linalg.norm(t)
@@ -345,6 +347,21 @@ def _guidewire(stage, wire, inlet):
 
     carriage = body("/World/Guidewire/carriage", base, m_seg, shape=False)
     segs = [body(f"/World/Guidewire/seg_{i}", base + i * l * t, m_seg) for i in range(wire.segments)]
+    # physics materials of the wire: the shaft's friction, and the soft tip's where it has its
+    # own (the presets' hydrophilic tips: 0; in the MJCF the tip then outranks the walls)
+    fr_tip = wire.tip_friction_value
+    for name, mu, sel in (("WirePhysics", wire.friction, range(wire.segments - wire.tip_segments)),
+                          ("WireTipPhysics", fr_tip, range(wire.segments - wire.tip_segments, wire.segments))):
+        if not len(sel):
+            continue
+        wm = UsdShade.Material.Define(stage, f"/World/Looks/{name}")
+        wpm = UsdPhysics.MaterialAPI.Apply(wm.GetPrim())
+        wpm.CreateStaticFrictionAttr(float(mu))
+        wpm.CreateDynamicFrictionAttr(float(mu))
+        wpm.CreateRestitutionAttr(0.0)
+        for i in sel:
+            g = stage.GetPrimAtPath(f"/World/Guidewire/seg_{i}/geom")
+            UsdShade.MaterialBindingAPI.Apply(g).Bind(wm, UsdShade.Tokens.weakerThanDescendants, "physics")
     push = UsdPhysics.PrismaticJoint.Define(stage, "/World/Guidewire/joints/push")
     joint_frames(push, None, carriage, base)
     push.CreateAxisAttr(UsdGeom.Tokens.z)

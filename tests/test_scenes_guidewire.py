@@ -38,6 +38,37 @@ def test_preset_names_and_overrides():
         WireParams("x", outer_diameter_mm=0.5, length_mm=100.0, joint="slider")
 
 
+def test_tip_friction_of_the_hydrophilic_tip():
+    """The presets' tips are frictionless (one-row contacts), the shafts keep their friction;
+    ``tip_contact`` makes the tip geoms outrank the walls with the given stiffness; a custom
+    wire's tip has the shaft's friction unless told."""
+    w = wire_preset("0.035")
+    assert w.tip_friction == 0.0 and w.tip_friction_value == 0.0 and w.friction == 0.1
+    n, nt = w.segments, w.tip_segments
+    contact = {"priority": 2, "solref": [0.002, 1.0], "solimp": [0.99, 0.9999, 1e-4, 0.5, 2.0]}
+    for tc in (None, contact):
+        m = guidewire_spec(w, tip_contact=tc).compile()
+        ids = [m.geom(f"wire_geom{i}").id for i in range(n)]
+        shaft, tip = ids[:n - nt], ids[n - nt:]
+        assert np.all(m.geom_condim[shaft] == 3) and np.all(m.geom_friction[shaft, 0] == pytest.approx(0.1))
+        assert np.all(m.geom_condim[tip] == 1) and np.all(m.geom_friction[tip, 0] == 0)
+        assert np.all(m.geom_priority[shaft] == 0)
+        if tc is None:
+            assert np.all(m.geom_priority[tip] == 0)
+        else:
+            assert np.all(m.geom_priority[tip] == 2)
+            np.testing.assert_allclose(m.geom_solref[tip], np.tile(contact["solref"], (nt, 1)))
+            np.testing.assert_allclose(m.geom_solimp[tip], np.tile(contact["solimp"], (nt, 1)))
+    # a tip with the shaft's friction: nothing to outrank
+    custom = WireParams("x", outer_diameter_mm=0.5, length_mm=100.0, segments=40)
+    assert custom.tip_friction is None and custom.tip_friction_value == custom.friction
+    m = guidewire_spec(custom, tip_contact=contact).compile()
+    assert np.all(m.geom_priority == 0) and np.all(m.geom_condim == 3)
+    for bad in (-0.1, float("nan"), float("inf"), True, "0"):
+        with pytest.raises(InputError, match="tip_friction"):
+            wire_preset("0.014", tip_friction=bad)
+
+
 @pytest.mark.parametrize("joint", ["hinge", "ball"])
 def test_compiled_chain_matches_the_parameters(joint):
     import mujoco

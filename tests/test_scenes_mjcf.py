@@ -157,38 +157,53 @@ def test_a_wire_leaving_through_the_outlet_is_not_an_escape(shared_data, tmp_pat
 
 
 def test_wall_contacts_take_the_scene_contact_parameters(y_scene):
-    """The walls outrank the wire (geom priority): a wall contact has the solref/solimp the
-    options set, not their average with the wire geoms' MuJoCo defaults (a softer contact)."""
+    """The walls outrank the wire's shaft (geom priority): a wall contact has the solref/solimp
+    the options set, not their average with the wire geoms' MuJoCo defaults (a softer contact),
+    and the larger friction. The presets' hydrophilic tips outrank the walls with the same
+    solref/solimp: a tip contact is frictionless, one constraint row."""
     import mujoco
 
-    from scenes.mjcf import WALL_PRIORITY, SceneOptions
+    from scenes.guidewire import wire_preset
+    from scenes.mjcf import TIP_PRIORITY, WALL_PRIORITY, SceneOptions
 
     g, surface, out, rep = y_scene
     m = mujoco.MjModel.from_xml_path(str(out / "scene.xml"))
     d = mujoco.MjData(m)
     kind = m.geom_user[:, GEOM_USER.index("kind")]
     wall = np.isin(kind, (KIND_WALL, KIND_SHEATH))
-    assert np.all(m.geom_priority[wall] == WALL_PRIORITY)
-    assert np.all(m.geom_priority[~wall] < WALL_PRIORITY)
+    w = wire_preset("0.018")
+    wire_geoms = [m.geom(f"wire/wire_geom{i}").id for i in range(w.segments)]
+    tip = np.zeros(m.ngeom, bool)
+    tip[wire_geoms[w.segments - w.tip_segments:]] = True
+    assert w.tip_friction == 0.0 and 0 < w.tip_segments < w.segments
+    assert np.all(m.geom_priority[wall] == WALL_PRIORITY) and np.all(m.geom_priority[tip] == TIP_PRIORITY)
+    assert np.all(m.geom_priority[~wall & ~tip] < WALL_PRIORITY)
+    assert np.all(m.geom_condim[tip] == 1) and np.all(m.geom_friction[tip, 0] == 0)
     opt = SceneOptions()
     r_wire = 0.5 * 0.018 * 25.4e-3
     d.ctrl[m.actuator("wire/wire_push").id] = 0.03
-    seen = 0
+    seen = {True: 0, False: 0}
     for _ in range(1500):
         mujoco.mj_step(m, d)
         for c in d.contact[:d.ncon]:
             assert wall[c.geom[0]] != wall[c.geom[1]]
             np.testing.assert_allclose(c.solref, [opt.contact_timeconst_s, opt.contact_dampratio])
             np.testing.assert_allclose(c.solimp, opt.wall_solimp(r_wire), rtol=1e-6)
-            np.testing.assert_allclose(c.friction[0], max(opt.wall_friction, 0.1))
-            seen += 1
-    assert seen > 0
+            at_tip = bool(tip[c.geom[0]] or tip[c.geom[1]])
+            if at_tip:
+                assert c.dim == 1
+            else:
+                assert c.dim == 3
+                np.testing.assert_allclose(c.friction[0], max(opt.wall_friction, 0.1))
+            seen[at_tip] += 1
+    assert seen[True] > 0 and seen[False] > 0, seen
 
 
 def test_frictionless_scene_has_one_row_contacts(tmp_path):
     """Walls without friction and a frictionless wire: the walls' condim is 1 (they outrank the
     wire, so it is the contacts'), every contact is one constraint row, and the push still stays
-    inside; with friction the same scene has condim-3 contacts of a pyramid's four rows."""
+    inside; with friction (a wire whose tip has the shaft's) the same scene has condim-3 contacts
+    of a pyramid's four rows."""
     import mujoco
 
     from scenes.guidewire import wire_preset
@@ -199,7 +214,7 @@ def test_frictionless_scene_has_one_row_contacts(tmp_path):
     surface = mesh_graph(g, levels=2)
     rows = {}
     for name, wire, opt in (("frictionless", wire_preset("0.018", friction=0.0), SceneOptions(wall_friction=0.0)),
-                            ("friction", wire_preset("0.018"), SceneOptions())):
+                            ("friction", wire_preset("0.018", tip_friction=None), SceneOptions())):
         out = tmp_path / name
         out.mkdir()
         rep = build_scene(g, surface, out, formats=("mjcf",), wire=wire,

@@ -78,6 +78,14 @@ def test_curves_and_proxies_carry_the_graph(loop_scene):
     assert len(joints) == w["segments"] + 1          # push, spin and one bend per segment boundary
     bend = UsdPhysics.DriveAPI(st.GetPrimAtPath("/World/Guidewire/joints/bend_1"), "rotX")
     assert bend.GetStiffnessAttr().Get() == pytest.approx(w["joint_stiffness_shaft_nm_per_rad"] * np.pi / 180)
+    # physics materials: the shaft's friction on the shaft, the hydrophilic tip's (0) on the tip
+    from pxr import UsdShade
+
+    n, nt = w["segments"], w["tip_segments"]
+    for i, mu in ((0, w["friction"]), (n - nt - 1, w["friction"]), (n - nt, 0.0), (n - 1, 0.0)):
+        geom = st.GetPrimAtPath(f"/World/Guidewire/seg_{i}/geom")
+        mat, _ = UsdShade.MaterialBindingAPI(geom).ComputeBoundMaterial("physics")
+        assert UsdPhysics.MaterialAPI(mat.GetPrim()).GetDynamicFrictionAttr().Get() == pytest.approx(mu)
 
 
 def test_formats_reopen_with_the_same_content_and_validate(loop_scene):

@@ -68,6 +68,7 @@ def cathsim_model(wire_name: str, scene_xml: Path):
     import mujoco
 
     from scenes.guidewire import guidewire_spec, wire_preset
+    from vascsim.scenario import wire_tip_contact
 
     ours = mujoco.MjModel.from_xml_path(str(scene_xml))
     wall = np.nonzero(ours.geom_user[:, 0] == 1)[0]
@@ -91,7 +92,7 @@ def cathsim_model(wire_name: str, scene_xml: Path):
     L = wire.length_mm * 1e-3
     frame = spec.worldbody.add_frame(name="wire_mount", pos=[0.0, -(L - 0.015), 0.0],
                                      quat=[np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0])
-    spec.attach(guidewire_spec(wire), frame=frame, prefix="wire/")
+    spec.attach(guidewire_spec(wire, tip_contact=wire_tip_contact(ours)), frame=frame, prefix="wire/")
     return spec.compile()
 
 

@@ -70,7 +70,7 @@ def build_cathsim(out_dir: Path, wire, options) -> Path:
     import mujoco
 
     from scenes.guidewire import guidewire_spec
-    from scenes.mjcf import WALL_CONAFFINITY, WALL_CONTYPE, WALL_PRIORITY, wall_condim
+    from scenes.mjcf import WALL_CONAFFINITY, WALL_CONTYPE, WALL_PRIORITY, tip_contact, wall_condim
 
     src = DATA / "cathsim-low-tort" / "low_tort.xml"
     spec = mujoco.MjSpec.from_file(str(src))
@@ -91,7 +91,8 @@ def build_cathsim(out_dir: Path, wire, options) -> Path:
     L = wire.length_mm * 1e-3
     frame = spec.worldbody.add_frame(name="wire_mount", pos=[0.0, -(L - 0.015), 0.0],
                                      quat=[np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0])
-    spec.attach(guidewire_spec(wire), frame=frame, prefix="wire/")
+    # the same wire as in our scene, tip contact parameters included
+    spec.attach(guidewire_spec(wire, tip_contact=tip_contact(options, wire)), frame=frame, prefix="wire/")
     spec.compile()
     path = out_dir / "low_tort_with_wire.xml"
     path.write_text(spec.to_xml())

@@ -171,7 +171,7 @@ def lean_model(scene: Scene, *, check_steps: int = 60):
                                 size=full.site_size[sid].tolist())
     frame = spec.worldbody.add_frame(name="wire_mount", pos=full.body_pos[base].tolist(),
                                      quat=full.body_quat[base].tolist())
-    spec.attach(guidewire_spec(wire), frame=frame, prefix="wire/")
+    spec.attach(guidewire_spec(wire, tip_contact=wire_tip_contact(full)), frame=frame, prefix="wire/")
     try:
         lean = spec.compile()
     except Exception:  # noqa: BLE001 (the wire module changed: use the full scene)
@@ -191,6 +191,22 @@ def lean_model(scene: Scene, *, check_steps: int = 60):
     if da.qpos.shape != db.qpos.shape or not np.allclose(da.qpos, db.qpos, rtol=0, atol=1e-9):
         return None
     return lean
+
+
+def wire_tip_contact(model) -> dict | None:
+    """The ``tip_contact`` of :func:`scenes.guidewire.guidewire_spec` that built ``model``'s wire
+    (read from its last geom, the tip's; None where the tip does not outrank the walls)."""
+    import mujoco
+
+    ids = [i for i in range(model.ngeom) if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) or "")
+           .startswith("wire/wire_geom")]
+    if not ids:
+        return None
+    tip = max(ids, key=lambda i: int(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i).rsplit("geom", 1)[1]))
+    if model.geom_priority[tip] <= 0:
+        return None
+    return {"priority": int(model.geom_priority[tip]), "solref": model.geom_solref[tip].tolist(),
+            "solimp": model.geom_solimp[tip].tolist()}
 
 
 _COPY = {
