@@ -19,7 +19,10 @@ push force limits of 0.2, 0.4 and 1 N (the order of the forces used to advance s
 contacts are soft in acceleration, so a light wire pushed much harder sinks into the wall). Their
 ``E`` is that of superelastic nitinol (austenite, ~60 GPa) applied to the full outer diameter,
 as the issue asks; real wires with a thinner core over a coil or jacket are softer, so calibrate
-``youngs_modulus_gpa`` against a bench measurement when it matters.
+``youngs_modulus_gpa`` against a bench measurement when it matters. Their shafts have a sliding
+friction of 0.1 (PTFE-like); their soft tips are hydrophilic-coated and frictionless
+(``tip_friction`` 0; wet hydrophilic coatings measure ~0.01-0.05), which makes a tip contact
+one constraint row.
 """
 
 from __future__ import annotations

@@ -19,6 +19,8 @@ Measured, interleaved (ours, CathSim, ours, ...) so machine load hits both alike
   points decides how often the tip drags on the wall;
 * ``--frictionless``: wire and walls without friction in both scenes, so that every contact is
   one constraint row (condim 1) instead of a friction pyramid's four;
+* ``--tip-friction shaft``: the wire's soft tip with the shaft's friction (the presets' tips are
+  hydrophilic and frictionless, ``WireParams.tip_friction``), in both scenes;
 * ``--same-vessel``: one vessel walled both ways. CathSim's phantom goes through our own chain
   (``tools/cathsim_phantom.py``: its lumen as a CTA-like scan, ``recon.reconstruct``, our
   scene), and CathSim's hull scene gets its wire where our scene mounts it; both pushed as
@@ -29,7 +31,7 @@ CathSim's wire goes where CathSim's own guidewire starts (origin, along +y, tip 
 
     python tools/bench_scene.py [--steps 3000] [--repeats 3] [--wire 0.035] [--levers [--lever-steps 2000]
                                 [--lever-repeats 2]] [--tip-rolls] [--same-vessel] [--frictionless]
-                                [--json out.json]
+                                [--tip-friction preset|shaft] [--json out.json]
 """
 
 from __future__ import annotations
@@ -358,6 +360,9 @@ def main(argv=None) -> int:
                     help="also compare on one vessel: our scene of CathSim's phantom (reconstructed) and its hulls")
     ap.add_argument("--frictionless", action="store_true",
                     help="wire and walls without friction (one-row contacts, condim 1) in both scenes")
+    ap.add_argument("--tip-friction", choices=("preset", "shaft"), default="preset",
+                    help="the wire's soft tip: the preset's (hydrophilic, frictionless: one-row contacts) or "
+                         "with the shaft's friction (the wire before tip_friction existed)")
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     a = ap.parse_args(argv)
     if not (DATA / "cathsim-low-tort" / "low_tort.xml").is_file():
@@ -369,6 +374,8 @@ def main(argv=None) -> int:
     from scenes.mjcf import SceneOptions
 
     wire = wire_preset(a.wire, friction=0.0) if a.frictionless else wire_preset(a.wire)
+    if a.tip_friction == "shaft":
+        wire = wire_preset(wire, tip_friction=None)
     options = SceneOptions(wall_friction=0.0) if a.frictionless else SceneOptions()
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench_scene_") as tmp:
@@ -392,6 +399,7 @@ def main(argv=None) -> int:
         roll_rows = tip_rolls(rows, a.steps, a.repeats) if a.tip_rolls else None
         same = same_vessel(tmp, wire, options, a.steps, a.repeats) if a.same_vessel else None
     res = {"wire": wire.name, "segments": wire.segments, "wire_friction": wire.friction,
+           "wire_tip_friction": wire.tip_friction_value,
            "options": asdict(options), "steps": a.steps,
            "repeats": a.repeats, "our_scene_build_seconds": round(build_s, 3)}
     if a.levers:
