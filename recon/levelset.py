@@ -184,6 +184,70 @@ def _intensity_sample(image: np.ndarray, sample: int) -> np.ndarray:
     return a.astype(np.float64)
 
 
+def _padding_value(image: np.ndarray, a: np.ndarray, *, fill_fraction: float = 0.05,
+                   min_box_fraction: float = 0.3) -> float | None:
+    """The constant that pads a scan outside its field of view, or None.
+
+    Zero padding, a resampling's or a reformat's empty border and CT's out-of-field value
+    (-2048, -3024 HU) make a value that many voxels hold *exactly*, below all the measured
+    ones. It is taken for padding when it is the minimum of the sample ``a`` (of ``image``),
+    more than ``fill_fraction`` of the sample holds it, and the other voxels are a compact
+    field of view (at least ``min_box_fraction`` of their bounding box, as a box, a cylinder or
+    an ellipsoid are) rather than sparse structures on a noise-free background, whose zeros
+    are a measurement (a synthetic tree such as VascuSynth's original image, a binary mask);
+    and the padding is a region (most of it survives an erosion by a voxel), not noise clipped
+    at the data type's minimum.
+    """
+    if image.ndim != 3 or a.size == 0:
+        return None
+    v = float(a.min())
+    if np.count_nonzero(a == v) <= fill_fraction * a.size:
+        return None
+    rest = a[a != v]
+    if rest.size < 64 or not rest.max() > rest.min():
+        return None
+    from scipy import ndimage as ndi
+
+    fill = np.asarray(image[::2, ::2, ::2]) == v
+    sub = ~fill
+    if not sub.any():
+        return None
+    box = 1
+    for ax in range(3):
+        hit = np.nonzero(sub.any(axis=tuple(k for k in range(3) if k != ax)))[0]
+        box *= int(hit[-1] - hit[0] + 1)
+    if np.count_nonzero(sub) < min_box_fraction * box:
+        return None
+    # a region, not scattered voxels (noise clipped at the data type's minimum is not padding):
+    # most of it survives an erosion by one voxel
+    kept = ndi.binary_erosion(fill, structure=np.ones((3, 3, 3), bool), border_value=1)
+    return v if np.count_nonzero(kept) >= 0.5 * np.count_nonzero(fill) else None
+
+
+def _statistics_sample(image: np.ndarray, sample: int = 4_000_000) -> tuple[np.ndarray, float | None]:
+    """The intensity sample of :func:`_intensity_sample` without the padding value
+    (:func:`_padding_value`), and that value (None: no padding)."""
+    a = _intensity_sample(image, sample)
+    pad = _padding_value(np.asarray(image), a)
+    return (a[a != pad] if pad is not None else a), pad
+
+
+def _separation(lower: np.ndarray, upper: np.ndarray) -> float:
+    """How far apart two classes are: the gap between their medians over the sum of their
+    robust SDs (1.4826 MAD). Otsu's split of one unimodal class gives 1.0-1.35 (Gaussian 1.14,
+    uniform 1.35, Laplace 0.98); vessel against tissue measures 1.7 (the vmtk MRA) to 28 (CT)."""
+    def rsd(x):
+        return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+    gap = float(np.median(upper) - np.median(lower))
+    den = rsd(lower) + rsd(upper)
+    return gap / den if den > 0 else (math.inf if gap > 0 else 0.0)
+
+
+# a split whose classes are this far apart (see _separation) is between two tissues, not within one
+MIN_SEPARATION = 1.7
+
+
 def _otsu_chain(a: np.ndarray, max_fraction: float):
     """Otsu's threshold, again above it while the bright part is over ``max_fraction`` of ``a``.
 
@@ -230,12 +294,45 @@ def estimate_vessel_statistics(image: np.ndarray, *, tau: float = 0.2, max_fract
     m, sigma, threshold : float
         Intensity units of ``image``.
     """
-    return _vessel_statistics(_intensity_sample(image, sample), tau, max_fraction, upper_percentile)[:3]
+    return _vessel_statistics(_statistics_sample(image, sample)[0], tau, max_fraction, upper_percentile)[:3]
 
 
-def _vessel_statistics(a: np.ndarray, tau: float, max_fraction: float = 0.15, upper_percentile: float = 99.5):
-    """:func:`estimate_vessel_statistics` on a sample; also returns the Otsu chain's ``t_below``."""
+# CT in Hounsfield units: air at -1000; contrast-enhanced blood 150-600 HU; cortical bone and
+# metal above BONE_HU
+AIR_HU = (-1100.0, -850.0)
+BONE_HU = 700.0
+
+
+def _looks_like_hu(a: np.ndarray) -> bool:
+    """A CT in Hounsfield units: at least 5 % of the (padding-free) sample is air."""
+    return bool(np.count_nonzero((a >= AIR_HU[0]) & (a <= AIR_HU[1])) >= 0.05 * a.size)
+
+
+def _vessel_statistics(a: np.ndarray, tau: float, max_fraction: float = 0.15, upper_percentile: float = 99.5,
+                       notes: list | None = None):
+    """:func:`estimate_vessel_statistics` on a sample; also returns the Otsu chain's ``t_below``.
+
+    In a CT in Hounsfield units (:func:`_looks_like_hu`) whose bright class is bone (its median
+    above ``BONE_HU``: a spine or a skull is brighter than the contrast), the statistics are
+    taken again without the voxels above ``BONE_HU``; ``notes`` (a list) receives a line saying
+    so. The level set then grows through the vessels' range only and shrinks from the bone.
+    """
     t_below, t, sel = _otsu_chain(a, max_fraction)
+    if sel.size and float(np.median(sel)) > BONE_HU and _looks_like_hu(a):
+        soft = a[a <= BONE_HU]
+        if soft.size >= 64 and soft.max() > soft.min():
+            bone = float(np.median(sel))
+            sb, st, ss = _otsu_chain(soft, max_fraction)
+            below = soft[(soft > sb) & (soft <= st)]
+            # below the bone, a class of contrast-enhanced blood, well apart from the tissue
+            if (ss.size and below.size and 150.0 < float(np.median(ss)) <= BONE_HU
+                    and _separation(below, ss) >= MIN_SEPARATION):
+                t_below, t, sel = sb, st, ss
+                if notes is not None:
+                    notes.append(f"the brightest class (median {bone:.0f} HU) looks like bone in a CT, with "
+                                 f"contrast-enhanced blood below it (median {float(np.median(ss)):.0f} HU): the "
+                                 f"vessel statistics leave out the voxels above {BONE_HU:.0f} HU (set "
+                                 f"levelset.vessel_mean and init_threshold to override)")
     u = float(np.percentile(sel, upper_percentile)) if sel.size else float(a.max())
     if not u > t:
         raise VolumeError("the volume has no bright structure to segment (intensity statistics are degenerate)")
@@ -262,7 +359,7 @@ def estimate_background(image: np.ndarray, *, threshold: float | None = None, be
     median, noise_sd : float
         Intensity units of ``image``.
     """
-    a = _intensity_sample(image, sample)
+    a = _statistics_sample(image, sample)[0]
     if threshold is not None and below is not None:
         t_below, t = float(below), float(threshold)
     else:
@@ -372,13 +469,17 @@ def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, backgrou
     return out
 
 
-def _resolve_statistics(image, p: LevelSetParams):
+def _resolve_statistics(image, p: LevelSetParams, notes: list | None = None):
     """``(m, sigma, threshold, t_below)``; ``t_below`` (see :func:`_otsu_chain`) is None unless estimated."""
     m, sd, t = p.vessel_mean, p.vessel_sd, p.init_threshold
     k = math.sqrt(math.log(1.0 / p.balloon_tau))
     t_below = None
     if m is None or (sd is None and t is None):
-        em, esd, et, t_below = _vessel_statistics(_intensity_sample(image, 4_000_000), p.balloon_tau)
+        a, pad = _statistics_sample(image, 4_000_000)
+        if pad is not None and notes is not None:
+            notes.append(f"{np.count_nonzero(np.asarray(image) == pad) / np.asarray(image).size:.0%} of the voxels "
+                         f"hold the padding value {pad:g}: left out of the intensity statistics")
+        em, esd, et, t_below = _vessel_statistics(a, p.balloon_tau, notes=notes)
         if m is None:
             m = em
             if t is None and sd is None:
@@ -529,7 +630,8 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         if sm.shape != img.shape or not sm.any():
             raise InputError(f"statistics_mask: expected a non-empty bool array of shape {img.shape}")
         stats_img = img[sm]
-    m, sd, thr, t_below = _resolve_statistics(stats_img, params)
+    notes = []
+    m, sd, thr, t_below = _resolve_statistics(stats_img, params, notes)
     if init_mask is None:
         init_mask = img >= thr
     else:
@@ -666,7 +768,7 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         "init_voxels": n_init, "side_changes_per_window": history, "inside_voxels": int(np.count_nonzero(phi < 0)),
         "active_blocks_final": int(state["n"]), "block_steps": int(state["work"]), "device": device,
         "seconds_prepare": round(t_prep, 3), "seconds_total": round(time.perf_counter() - t0, 3),
-        **thin,
+        "statistics_notes": notes, **thin,
     }
     return LevelSetResult(phi, m, sd, thr, it, converged, report)
 
@@ -694,7 +796,9 @@ def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, upp
         return flat if mask is None else flat[np.asarray(mask, bool).reshape(-1)[::step]]
 
     if t_below is None:
-        t_below, _t, _sel = _otsu_chain(sample(stats_mask).astype(np.float64), 0.15)
+        vals = sample(stats_mask).astype(np.float64)
+        pad = _padding_value(img, vals) if stats_mask is None else None
+        t_below, _t, _sel = _otsu_chain(vals[vals != pad] if pad is not None else vals, 0.15)
     t_below = t_below if t_below < threshold else float(img.min())
     too_bright = img > np.float32(upper)
     parts = [None] if noise_region is None else [np.asarray(noise_region, bool), ~np.asarray(noise_region, bool)]
