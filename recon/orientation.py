@@ -1,10 +1,12 @@
 """Automatic flow direction of a vascular graph (the paper's hand work, §3.1).
 
 Every component gets one root: by default its free end (degree-1 node) with the
-largest end radius (an inlet is the widest vessel of a tree), or the node nearest
-to a given point. Each branch is then directed from its end that is nearer to the
-root, along the graph (shortest path, lengths in mm), to the farther one; ties are
-broken by node id. Because every node's shortest-path predecessor points to it,
+largest end radius (an inlet is the widest vessel of a tree), or, for the component
+whose centerline passes nearest to a given point, its node nearest to that point (a
+point a few radii away from every centerline is refused: see :func:`choose_roots`).
+Each branch is then directed from its end that is nearer to the root, along the graph
+(shortest path, lengths in mm), to the farther one; ties are broken by node id.
+Because every node's shortest-path predecessor points to it,
 
 * the result has no directed cycle, even through loops (a loop's two sides meet at
   a joint with two parents);
@@ -44,11 +46,41 @@ def _end_radius(g: VascularGraph) -> dict[int, float]:
     return r
 
 
+#: A root point is accepted within ``max(ROOT_REACH_RADII * r, ROOT_REACH_MIN_MM)`` of the
+#: nearest centerline point, ``r`` the graph's largest radius. A point in the lumen is
+#: within a radius; one clicked on the wall or just past an open end (where the centerline
+#: of a wide vessel can stop a radius or more short of the opening, and the nearest
+#: centerline point may be a thinner branch's) within ~2 r, so 3 r leaves a margin, and
+#: 5 mm keeps one for thin vessels (a few voxels, a click's precision). A point farther away
+#: is not on this vessel tree: usually coordinates of another convention.
+ROOT_REACH_RADII = 3.0
+ROOT_REACH_MIN_MM = 5.0
+
+
+def _nearest_centerline(g: VascularGraph, p: np.ndarray):
+    """(distance mm, branch id, radius mm there) of the centerline point nearest to ``p``."""
+    best = (np.inf, None, 0.0)
+    for b in g.branches.values():
+        d = np.linalg.norm(b.points - p, axis=1)
+        k = int(np.argmin(d))
+        if d[k] < best[0]:
+            best = (float(d[k]), b.id, float(b.radii[k]))
+    return best
+
+
+def _root_reach(radius: float) -> float:
+    return max(ROOT_REACH_RADII * radius, ROOT_REACH_MIN_MM)
+
+
 def choose_roots(g: VascularGraph, root_point=None) -> dict[int, int]:
     """Root node of every component: ``{component index: node id}``.
 
-    With ``root_point`` ((3,) mm), the component holding the nearest node is rooted at
-    that node; the other components use the default rule.
+    With ``root_point`` ((3,) mm, ITK/LPS), the component whose centerline passes
+    nearest to the point is rooted at its node nearest to the point; the other
+    components use the default rule. A point farther than
+    ``max(ROOT_REACH_RADII * r, ROOT_REACH_MIN_MM)`` from every centerline (``r``: the
+    graph's largest radius) raises :class:`InputError`, which says when
+    ``(-x, -y, z)`` (the point read as RAS, e.g. from 3D Slicer) would be accepted.
     """
     deg = g.degrees()
     er = _end_radius(g)
@@ -59,7 +91,22 @@ def choose_roots(g: VascularGraph, root_point=None) -> dict[int, int]:
         p = np.asarray(root_point, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise InputError(f"root={p.tolist()}: expected three finite coordinates x,y,z in mm")
-        ids = list(g.nodes)
+        gap, bid, _r = _nearest_centerline(g, p)
+        r = max(float(b.radii.max()) for b in g.branches.values())
+        reach = _root_reach(r)
+        if gap > reach:
+            pt = ",".join(f"{v:g}" for v in p)
+            msg = (f"root={pt}: the point is {gap:.4g} mm from the nearest vessel centerline (at most "
+                   f"{reach:.3g} mm expected: {ROOT_REACH_RADII:g} times the largest radius, {r:.3g} mm, at "
+                   f"least {ROOT_REACH_MIN_MM:g} mm; coordinates are ITK/LPS mm)")
+            q = p * np.array([-1.0, -1.0, 1.0])
+            gap_q, _bid, _r_q = _nearest_centerline(g, q)
+            if gap_q <= reach:
+                msg += (f"; it looks like RAS coordinates (3D Slicer): the LPS point "
+                        f"{','.join(f'{v:g}' for v in q)} is {gap_q:.3g} mm from a vessel")
+            raise InputError(msg)
+        comp = next(nodes for nodes, br in comps if bid in br)
+        ids = list(comp)
         d = np.linalg.norm(np.array([g.nodes[n] for n in ids]) - p, axis=1)
         forced = ids[int(np.argmin(d))]
     for k, (nodes, _br) in enumerate(comps):
@@ -79,7 +126,9 @@ def orient_graph(graph: VascularGraph, *, root_point=None) -> tuple[VascularGrap
     ----------
     graph : VascularGraph
     root_point : (3,) float, mm, optional
-        Root the component containing the nearest node at that node.
+        Root the component whose centerline passes nearest at its node nearest to the
+        point; :class:`InputError` when the point is far from every centerline
+        (see :func:`choose_roots`).
 
     Returns
     -------

@@ -15,6 +15,7 @@ that the Gaussian gives a curved edge (:func:`_unblur`), and clipped to
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -197,7 +198,9 @@ def estimate_radii(graph: VascularGraph, mask: np.ndarray, volume, params: Radiu
     if p.recenter:
         # a circle seen from a point offset by e has ray radii R + e . d_k, so the mean of
         # r_k d_k over evenly spread rays is e / 2
-        med = np.nanmedian(np.where(np.isfinite(r_ray), r_ray, np.nan), axis=1) if r_ray.size else r_ray
+        with warnings.catch_warnings():  # points where no ray found an edge (all NaN) fall back below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(np.where(np.isfinite(r_ray), r_ray, np.nan), axis=1) if r_ray.size else r_ray
         good = np.isfinite(r_ray) & (np.abs(r_ray - med[:, None]) <= 0.25 * med[:, None])
         full = good.all(axis=1) & inner
         off = 2.0 * np.where(good[..., None], r_ray[..., None] * D, 0.0).sum(axis=1) / max(1, r_ray.shape[1])
@@ -207,7 +210,8 @@ def estimate_radii(graph: VascularGraph, mask: np.ndarray, volume, params: Radiu
         if np.any(off != 0):
             P = P + off
             r_ray, D = _ray_radii(P, T, Rmax, sm, lo, volume, p)
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():  # nanmedian warns (warnings.warn) on all-NaN rows
+        warnings.simplefilter("ignore", RuntimeWarning)
         r_pt = np.nanmedian(np.where(np.isfinite(r_ray), r_ray, np.nan), axis=1)
     fallback = ~np.isfinite(r_pt)
     start = 0

@@ -12,9 +12,9 @@ One coordinate story, used everywhere in :mod:`recon`:
   mesh that :mod:`recon` makes from a volume is in these millimetres.
 
 Readers: NIfTI (``.nii``, ``.nii.gz``), NRRD (``.nrrd``, ``.nhdr``), MetaImage
-(``.mha``, ``.mhd``), any other single file SimpleITK reads, a folder holding one
-DICOM series, and ``.npz`` archives with ``array`` (``(z, y, x)``), ``spacing``
-(``(3,)``, x y z, mm) and optional ``origin`` (``(3,)``, mm) and ``direction``
+(``.mha``, ``.mhd``), any other single file SimpleITK reads, a DICOM folder (its
+series with the most slices), and ``.npz`` archives with ``array`` (``(z, y, x)``),
+``spacing`` (``(3,)``, x y z, mm) and optional ``origin`` (``(3,)``, mm) and ``direction``
 (``(3, 3)`` or ``(9,)`` row-major). Everything a reader gets is checked by
 :func:`validate_volume`; problems raise :class:`~recon.errors.VolumeError` with
 one line that names the file and what was expected.
@@ -32,7 +32,15 @@ import numpy as np
 
 from .errors import VolumeError
 
-__all__ = ["Volume", "read_volume", "write_volume", "validate_volume"]
+__all__ = ["Volume", "read_volume", "write_volume", "validate_volume", "DIRECTION_REPAIR_TOL"]
+
+#: Largest ``max |D^T D - I|`` of a direction matrix that :class:`Volume` orthonormalises
+#: instead of refusing. Cosines rounded to 3 decimals (entry errors <= 5e-4) deviate by
+#: at most ~2e-3 (2 * sqrt(3) * 5e-4), so 1e-2 leaves a margin (and covers most 2-decimal
+#: roundings); the polar correction moves an axis by about half the deviation (<= 0.3
+#: degree), no more than the header is already off. A sheared (CT gantry tilt of a degree
+#: or more: sin(1 deg) = 0.017) or scaled matrix deviates by more and is refused.
+DIRECTION_REPAIR_TOL = 1e-2
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,6 +59,18 @@ class Volume:
         Orthonormal matrix whose column ``c`` is the physical direction of index axis ``c`` (x, y, z).
     source : str
         Where the volume came from (a path or ``"array"``), for messages.
+    metadata : dict
+        What a reader chose or corrected, for reports: ``"dicom"`` (the series read when a
+        folder holds several) and ``"direction_orthonormalised"`` (see below). Empty by default.
+
+    Notes
+    -----
+    A direction that is orthonormal only to about 1e-2 (``max |D^T D - I|`` below
+    :data:`DIRECTION_REPAIR_TOL`, e.g. cosines rounded to 3 decimals in a ``.mhd`` or
+    ``.npz`` header) is replaced by the nearest orthogonal matrix (polar factor
+    ``U V^T`` of its SVD, which keeps the sign of the determinant) and the correction is
+    recorded in ``metadata["direction_orthonormalised"]``; a larger deviation (shear,
+    gantry tilt, scaled axes) is refused.
     """
 
     array: np.ndarray
@@ -58,9 +78,10 @@ class Volume:
     origin: np.ndarray
     direction: np.ndarray
     source: str = "array"
+    metadata: dict = None
 
     def __init__(self, array, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0), direction=None,
-                 source: str = "array"):
+                 source: str = "array", metadata: dict | None = None):
         arr = np.asarray(array)
         sp = np.asarray(spacing, dtype=np.float64).reshape(-1)
         org = np.asarray(origin, dtype=np.float64).reshape(-1)
@@ -71,14 +92,27 @@ class Volume:
             raise VolumeError(f"{source}: spacing={sp.tolist()} must be 3 positive finite numbers (mm, x y z)")
         if org.shape != (3,) or not np.all(np.isfinite(org)):
             raise VolumeError(f"{source}: origin={org.tolist()} must be 3 finite numbers (mm, x y z)")
-        if d.shape != (3, 3) or not np.all(np.isfinite(d)) or \
-                not np.allclose(d.T @ d, np.eye(3), atol=1e-4):
+        meta = dict(metadata or {})
+        if d.shape != (3, 3) or not np.all(np.isfinite(d)):
             raise VolumeError(f"{source}: direction={d.tolist()} must be an orthonormal 3x3 matrix")
+        dev = float(np.abs(d.T @ d - np.eye(3)).max())
+        if dev > 1e-4:
+            if dev > DIRECTION_REPAIR_TOL:
+                raise VolumeError(f"{source}: direction={d.tolist()} must be an orthonormal 3x3 matrix "
+                                  f"(max |D^T D - I| = {dev:.3g}; up to {DIRECTION_REPAIR_TOL:g} is corrected)")
+            u, _s, vt = np.linalg.svd(d)
+            fixed = u @ vt  # nearest orthogonal matrix (Frobenius); det keeps the sign of det(d)
+            meta["direction_orthonormalised"] = {
+                "given": [[round(float(v), 6) for v in row] for row in d],
+                "max_deviation": round(dev, 6),
+                "max_change": round(float(np.abs(fixed - d).max()), 6)}
+            d = fixed
         object.__setattr__(self, "array", arr)
         object.__setattr__(self, "spacing", sp)
         object.__setattr__(self, "origin", org)
         object.__setattr__(self, "direction", d)
         object.__setattr__(self, "source", str(source))
+        object.__setattr__(self, "metadata", meta)
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -138,7 +172,7 @@ class Volume:
         array = np.asarray(array)
         if array.shape != self.array.shape:
             raise VolumeError(f"{self.source}: new array shape {array.shape} differs from {self.array.shape}")
-        return Volume(array, self.spacing, self.origin, self.direction, source or self.source)
+        return Volume(array, self.spacing, self.origin, self.direction, source or self.source, self.metadata)
 
     # ------------------------------------------------------------------ SimpleITK
     def to_sitk(self):
@@ -211,9 +245,10 @@ def read_volume(path, *, validate: bool = True) -> Volume:
     Parameters
     ----------
     path : str or Path
-        ``.nii``/``.nii.gz``, ``.nrrd``, ``.mha``/``.mhd``, ``.npz`` or a folder with
-        one DICOM series (the first series found if several; the others are named
-        in no message, only counted).
+        ``.nii``/``.nii.gz``, ``.nrrd``, ``.mha``/``.mhd``, ``.npz`` or a DICOM folder
+        (of several series, the one with the most slices; the series read and those
+        skipped are recorded in ``metadata["dicom"]`` and, when some are skipped, in
+        ``source``; a tie for the most slices is refused).
     validate : bool
         Run :func:`validate_volume` (default).
 
@@ -330,6 +365,17 @@ def _check_nifti_complete(path: Path) -> None:
                           f"the header announces {need})")
 
 
+def _no_reader_message(path: Path) -> str:
+    """One line for a file that no SimpleITK ImageIO accepts (a text file, a wrong extension, ...)."""
+    name = path.name.lower()
+    ext = next((e for e in _SITK_FILE_EXT if name.endswith(e)), None)
+    expected = "expected .nii/.nii.gz/.nrrd/.mha/.mhd/.npz or a DICOM folder"
+    if ext is not None:
+        return f"{path}: no SimpleITK reader accepts this {ext} file (corrupt, or not really {ext})"
+    suffix = "".join(path.suffixes[-2:]) if name.endswith(".gz") else path.suffix
+    return f"{path}: not a volume format SimpleITK can read ({suffix or 'no extension'}); {expected}"
+
+
 def _read_sitk_file(path: Path) -> Volume:
     import SimpleITK as sitk
 
@@ -354,6 +400,8 @@ def _read_sitk_file(path: Path) -> Volume:
     except VolumeError:
         raise
     except RuntimeError as e:
+        if "Unable to determine ImageIO reader" in str(e):
+            raise VolumeError(_no_reader_message(path)) from None
         raise VolumeError(f"{path}: cannot read volume ({_sitk_message(e, captured)})") from None
     if img.GetDimension() == 4:
         img = img[:, :, :, 0]
@@ -363,28 +411,72 @@ def _read_sitk_file(path: Path) -> Volume:
     return Volume.from_sitk(img, source=str(path))
 
 
+def _series_description(first_file: str) -> str:
+    """SeriesDescription (0008,103E) of a DICOM file, '' when absent or unreadable."""
+    import SimpleITK as sitk
+
+    try:
+        with _quiet_stderr():
+            r = sitk.ImageFileReader()
+            r.SetFileName(first_file)
+            r.ReadImageInformation()
+            return r.GetMetaData("0008|103e").strip() if r.HasMetaDataKey("0008|103e") else ""
+    except RuntimeError:
+        return ""
+
+
 def _read_dicom_dir(path: Path) -> Volume:
+    """The DICOM series of a folder; of several, the one with the most slices.
+
+    A localizer or a dose report next to the scan is then skipped, and recorded in
+    ``metadata["dicom"]`` and the volume's source. Two or more series tied for the most
+    slices (two phases or reconstructions of one scan) are refused: which one is meant is
+    the user's call.
+    """
     import SimpleITK as sitk
 
     captured: list[str] = []
     try:
         with _quiet_stderr() as captured:  # GDCM warns on fd 2 when it finds no series
-            series = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))
-            files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), series[0]) if series else ()
+            series = list(sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path)))
+            files = {uid: sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), uid) for uid in series}
     except RuntimeError as e:
         raise VolumeError(f"{path}: cannot scan folder for DICOM ({_sitk_message(e, captured)})") from None
     if not series:
         raise VolumeError(f"{path}: folder holds no DICOM series; expected a volume file or a DICOM folder")
-    if len(files) < 2:
-        raise VolumeError(f"{path}: DICOM series {series[0]} has {len(files)} slice(s); expected a 3-D volume")
+    most = max(len(f) for f in files.values())
+    best = [uid for uid in series if len(files[uid]) == most]
+    if most < 2:
+        which = f"DICOM series {best[0]} has" if len(series) == 1 else f"each of its {len(series)} DICOM series has"
+        raise VolumeError(f"{path}: {which} {most} slice(s); expected a 3-D volume")
+    if len(best) > 1:
+        def label(uid):
+            d = _series_description(files[uid][0])
+            return f"{uid} ({most} slices{', ' + d if d else ''})"
+
+        listed = "; ".join(label(uid) for uid in sorted(best)[:5]) + ("; ..." if len(best) > 5 else "")
+        raise VolumeError(f"{path}: {len(best)} DICOM series have the most slices: {listed}; "
+                          "put the one to reconstruct in a folder of its own")
+    uid = best[0]
+    others = sorted((u for u in series if u != uid), key=lambda u: (-len(files[u]), u))
+    info = {"series_uid": uid, "slices": most, "description": _series_description(files[uid][0]),
+            "other_series_skipped": len(others),
+            "skipped": [{"series_uid": u, "slices": len(files[u])} for u in others]}
+    source = str(path)
+    if others:
+        desc = f" ({info['description']})" if info["description"] else ""
+        source = (f"{path} [DICOM series {uid}{desc}, {most} slices; {len(others)} other series skipped: "
+                  + ", ".join(f"{u} ({len(files[u])} slices)" for u in others[:3])
+                  + (", ..." if len(others) > 3 else "") + "]")
     reader = sitk.ImageSeriesReader()
-    reader.SetFileNames(files)
+    reader.SetFileNames(files[uid])
     try:
         with _quiet_stderr() as captured:
             img = reader.Execute()
     except RuntimeError as e:
-        raise VolumeError(f"{path}: cannot read DICOM series ({_sitk_message(e, captured)})") from None
-    return Volume.from_sitk(img, source=str(path))
+        raise VolumeError(f"{source}: cannot read DICOM series ({_sitk_message(e, captured)})") from None
+    vol = Volume.from_sitk(img, source=source)
+    return Volume(vol.array, vol.spacing, vol.origin, vol.direction, source, {**vol.metadata, "dicom": info})
 
 
 def _read_npz(path: Path) -> Volume:
