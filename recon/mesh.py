@@ -33,11 +33,13 @@ class MeshParams:
     def from_dict(cls, d: dict) -> "MeshParams":
         """From ``{"sections": {...}, "tiling": {...}}`` (e.g. a TOML table); unknown keys raise."""
         d = dict(d or {})
-        sec = _dc_from(SectionParams, d.pop("sections", {}), "sections")
-        til = dict(d.pop("tiling", {}))
+        sec = _dc_from(SectionParams, d.pop("sections", {}), "mesh.sections")
+        til = d.pop("tiling", {})
+        if not isinstance(til, dict):
+            raise InputError(f"[mesh.tiling] parameters: expected a table of parameters, got {til!r}")
         if d:
-            raise InputError(f"mesh parameters: unknown keys {sorted(d)}; expected 'sections', 'tiling'")
-        return cls(tiling=_dc_from(TilingParams, {**til, "sections": sec}, "tiling"))
+            raise InputError(f"[mesh] parameters: unknown keys {sorted(d)}; expected 'sections', 'tiling'")
+        return cls(tiling=_dc_from(TilingParams, {**til, "sections": sec}, "mesh.tiling"))
 
     @classmethod
     def from_toml(cls, path) -> "MeshParams":
@@ -55,11 +57,73 @@ class MeshParams:
 def _dc_from(cls, d, name):
     if isinstance(d, cls):
         return d
+    if not isinstance(d, dict):
+        raise InputError(f"[{name}] parameters: expected a table of parameters, got {d!r}")
     names = {f.name for f in fields(cls)}
     bad = sorted(set(d) - names)
     if bad:
-        raise InputError(f"{name} parameters: unknown keys {bad}; expected some of {sorted(names)}")
-    return replace(cls(), **d)
+        raise InputError(f"[{name}] parameters: unknown keys {bad}; expected some of {sorted(names)}")
+    return replace(cls(), **check_param_types(cls, d, name, skip=("sections",)))
+
+
+_TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string",
+               "tuple": "a list"}
+
+
+def check_param_types(cls, d: dict, name: str, *, skip=()) -> dict:
+    """``d`` (parameters of dataclass ``cls``) with each value checked against its field's type.
+
+    Booleans are refused where a number is expected (``True`` is an ``int`` in Python), strings
+    and tables where a number or a flag is, NaN and infinities everywhere; an integral float
+    where an integer is expected becomes that integer, an integer where a float is expected a
+    float. Fields annotated ``X | None`` also take None. Other annotations are not checked.
+
+    Raises
+    ------
+    InputError
+        One line naming ``[name] key``, the value and the expected type.
+    """
+    ann = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+           for f in fields(cls)}
+    out = dict(d)
+    for key, v in d.items():
+        if key in skip or key not in ann:
+            continue
+        kinds = [t.strip() for t in ann[key].split("|")]
+        if v is None and "None" in kinds:
+            continue
+        kind = next((k for k in kinds if k in _TYPE_WORDS), None)
+        if kind is None:
+            continue
+        ok = False
+        if kind == "bool":
+            ok = isinstance(v, (bool, np.bool_))
+            v = bool(v) if ok else v
+        elif kind == "int":
+            if isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)):
+                ok, v = True, int(v)
+            elif isinstance(v, (float, np.floating)) and np.isfinite(v) and float(v).is_integer():
+                ok, v = True, int(v)
+        elif kind == "float":
+            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)):
+                ok, v = bool(np.isfinite(v)), float(v)
+        elif kind == "str":
+            ok = isinstance(v, str)
+        elif kind == "tuple":
+            ok = isinstance(v, (list, tuple))
+        if not ok:
+            want = _TYPE_WORDS[kind] + (" or left out (None)" if "None" in kinds else "")
+            raise InputError(f"[{name}] {key} = {v!r}: expected {want}")
+        out[key] = v
+    return out
+
+
+def _short_list(v, n: int = 8) -> str:
+    """``[a, b, ...]`` cut after ``n`` items, with the count when cut (one-line messages)."""
+    v = list(v)
+    if len(v) <= n:
+        return str(v)
+    return "[" + ", ".join(str(x) for x in v[:n]) + f", ... ({len(v)} in all)]"
 
 
 @dataclass
@@ -119,6 +183,10 @@ def mesh_graph(graph: VascularGraph, *, levels: int = 2, open_ends: bool = False
     if not isinstance(levels, (int, np.integer)) or levels < 0 or levels > 6:
         raise InputError(f"levels={levels!r}: expected an integer from 0 to 6")
     g = graph.copy().validate()
+    # the tiling visits nodes and branches in dict order: canonical (id) order makes the surface
+    # that of the same graph read back from graph.json (written sorted), whatever built it
+    g.nodes = {n: g.nodes[n] for n in sorted(g.nodes)}
+    g.branches = {b: g.branches[b] for b in sorted(g.branches)}
     t0 = time.perf_counter()
     bm = tile_graph(g, params=params.tiling, open_ends=open_ends)
     t_tile = time.perf_counter() - t0
@@ -155,7 +223,8 @@ def mesh_graph(graph: VascularGraph, *, levels: int = 2, open_ends: bool = False
             raise MeshError(
                 "the surface failed its checks: "
                 + json.dumps({k: fin[k] for k in ("watertight", "edge_manifold", "vertex_manifold", "oriented")})
-                + f", genus {got} vs graph cycles {expect}")
+                + f", genus {_short_list(got)} (total {sum(got)}) vs graph cycles {_short_list(expect)} "
+                f"(total {sum(expect)}) over {len(expect)} components")
     return VesselSurface(g, meshes, ops, bm.sections, report)
 
 

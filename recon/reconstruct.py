@@ -41,14 +41,15 @@ from .centerline import (CenterlineParams, collapse_bubbles, connect_gaps, exten
                          skeleton_to_graph, smooth_branches)
 from .clean import CleanParams
 from .enhance import EnhanceParams
-from .errors import InputError, VolumeError
+from .errors import InputError, MeshError, VolumeError
 from .graph import VascularGraph
 from .levelset import LevelSetParams
+from .mesh import check_param_types
 from .radius import RadiusParams, coverage_from_phi
 from .skeleton import SkeletonParams
 from .volume import Volume, validate_volume
 
-__all__ = ["ReconstructParams", "ReconstructResult", "reconstruct", "STAGES"]
+__all__ = ["ReconstructParams", "ReconstructResult", "MeshStageError", "reconstruct", "STAGES"]
 
 STAGES = ("clean", "enhance", "levelset", "isosurface", "skeleton", "centerline", "radius", "orient", "mesh")
 
@@ -87,14 +88,33 @@ class ReconstructParams:
     device: str = "auto"
 
     def __post_init__(self):
+        from .mesh import MeshParams
+
+        def number(v):
+            return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
         if self.root_mm is not None:
-            r = tuple(float(v) for v in self.root_mm)
-            if len(r) != 3 or not all(np.isfinite(r)):
+            r = tuple(self.root_mm) if isinstance(self.root_mm, (list, tuple, np.ndarray)) else ()
+            if len(r) != 3 or not all(number(v) and np.isfinite(v) for v in r):
                 raise InputError(f"root_mm={self.root_mm!r}: expected three finite coordinates (mm)")
-            object.__setattr__(self, "root_mm", r)
-        object.__setattr__(self, "reverse", tuple(int(b) for b in self.reverse))
-        if self.mesh_levels is not None and not (isinstance(self.mesh_levels, int) and 0 <= self.mesh_levels <= 6):
+            object.__setattr__(self, "root_mm", tuple(float(v) for v in r))
+        rev = tuple(self.reverse) if isinstance(self.reverse, (list, tuple, np.ndarray)) else None
+        if rev is None or not all(isinstance(b, (int, np.integer)) and not isinstance(b, (bool, np.bool_))
+                                  for b in rev):
+            raise InputError(f"reverse={self.reverse!r}: expected a list of branch ids (integers)")
+        object.__setattr__(self, "reverse", tuple(int(b) for b in rev))
+        if self.mesh_levels is not None and not (isinstance(self.mesh_levels, (int, np.integer))
+                                                 and not isinstance(self.mesh_levels, (bool, np.bool_))
+                                                 and 0 <= self.mesh_levels <= 6):
             raise InputError(f"mesh_levels={self.mesh_levels!r}: expected an integer 0..6 or None")
+        if self.mesh_levels is not None:
+            object.__setattr__(self, "mesh_levels", int(self.mesh_levels))
+        if not isinstance(self.device, str):
+            raise InputError(f"device={self.device!r}: expected a string (auto, cpu, cuda, cuda:N)")
+        if not isinstance(self.mesh, dict):
+            raise InputError(f"mesh={self.mesh!r}: expected a table of mesh parameters ([mesh.sections], "
+                             "[mesh.tiling])")
+        MeshParams.from_dict(self.mesh)  # bad mesh keys or values fail here, before any computation
         # one device for every parallel stage (the sequential thinning keeps its own, the CPU)
         for name in ("enhance", "levelset", "radius"):
             sub = getattr(self, name)
@@ -120,7 +140,7 @@ class ReconstructParams:
             if bad:
                 raise InputError(f"[{name}]: unknown parameter(s) {bad}; expected some of {sorted(names)}")
             try:
-                kw[name] = dc(**sub)
+                kw[name] = dc(**check_param_types(dc, sub, name))
             except TypeError as e:
                 raise InputError(f"[{name}]: {e}") from None
         for key in ("root_mm", "reverse", "mesh_levels", "mesh", "device"):
@@ -146,7 +166,8 @@ class ReconstructParams:
         """The same parameters for data whose length unit is ``factor`` times smaller.
 
         Every length (``*_mm`` fields, the Gaussian SDs, pruning/gap lengths, radius range,
-        the curvature weight, which is a length times a speed) is multiplied by
+        the curvature weight, which is a length times a speed; the mesh's ``*_mm`` parameters,
+        ``[mesh.sections]`` ``beta_mm`` and ``min_spacing_mm``) is multiplied by
         ``factor``, the diffusion contrast (intensity per length) divided by it. Use it
         for volumes whose spacing is not in millimetres or much finer than CTA, e.g.
         ``params.scaled_lengths(spacing / 0.6)`` keeps the paper's settings per voxel.
@@ -167,13 +188,40 @@ class ReconstructParams:
                     smooth_sd_mm=sc(c.smooth_sd_mm), sample_mm=sc(c.sample_mm))
         r = self.radius
         r = replace(r, gradient_sd_mm=r.gradient_sd_mm * f, min_mm=r.min_mm * f, max_mm=r.max_mm * f)
-        return replace(self, enhance=e, levelset=ls, centerline=c, radius=r)
+        return replace(self, enhance=e, levelset=ls, centerline=c, radius=r, mesh=_scaled_mesh(self.mesh, f))
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["root_mm"] = list(self.root_mm) if self.root_mm is not None else None
         d["reverse"] = list(self.reverse)
         return d
+
+
+def _scaled_mesh(mesh: dict, f: float) -> dict:
+    """The ``mesh`` table with every length of the mesh parameters (the ``*_mm`` fields of
+    ``[mesh.sections]`` and ``[mesh.tiling]``, defaults included) multiplied by ``f``."""
+    from .mesh import MeshParams
+
+    mp = MeshParams.from_dict(mesh)
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in (mesh or {}).items()}
+    for key, obj in (("sections", mp.tiling.sections), ("tiling", mp.tiling)):
+        sc = {fl.name: getattr(obj, fl.name) * f for fl in fields(obj) if fl.name.endswith("_mm")}
+        if sc:
+            out[key] = {**out.get(key, {}), **sc}
+    return out
+
+
+class MeshStageError(MeshError):
+    """The mesh stage failed after the graph was reconstructed.
+
+    ``result`` is the :class:`ReconstructResult` without a surface (``surface`` None), its
+    report saying why (``report["mesh_error"]``, ``report["stages"]["mesh"]["ok"]`` False),
+    so that the graph and the iso-surface need not be computed again.
+    """
+
+    def __init__(self, message: str, result: "ReconstructResult"):
+        super().__init__(message)
+        self.result = result
 
 
 @dataclass
@@ -245,8 +293,9 @@ class _Stages:
         finally:
             if cb is not None and hasattr(cb, "close"):
                 cb.close()
-        self.report[name] = {"seconds": round(time.perf_counter() - t0, 3),
-                             "cpu_seconds": round(time.process_time() - c0, 3), "peak_rss_mb": _peak_rss_mb()}
+            # also when the stage failed (a mesh error keeps the rest of the report)
+            self.report[name] = {"seconds": round(time.perf_counter() - t0, 3),
+                                 "cpu_seconds": round(time.process_time() - c0, 3), "peak_rss_mb": _peak_rss_mb()}
         return out
 
 
@@ -319,7 +368,10 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
     image = np.asarray(volume.array, dtype=np.float32)
     st = _Stages(progress)
     counts = {"shape_zyx": list(volume.shape), "spacing_xyz_mm": volume.spacing.tolist(),
-              "voxels": int(np.prod(volume.shape))}
+              "voxels": int(np.prod(volume.shape)), "source": volume.source}
+    if getattr(volume, "metadata", None):
+        # which DICOM series was read, a direction that was orthonormalised (recon.volume)
+        counts["volume_metadata"] = volume.metadata
     stage_info = {}
 
     keep = None
@@ -401,12 +453,17 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
     g.attrs["coordinates"] = "ITK/LPS physical mm"
 
     surface = None
+    mesh_error = None
     if p.mesh_levels is not None:
         from .mesh import MeshParams, mesh_graph
 
         mp = MeshParams.from_dict(p.mesh) if p.mesh else MeshParams()
-        surface = st.run("mesh", mesh_graph, g, levels=p.mesh_levels, params=mp)
-        stage_info["mesh"] = {"ok": surface.report.get("ok"), "levels": p.mesh_levels}
+        try:
+            surface = st.run("mesh", mesh_graph, g, levels=p.mesh_levels, params=mp)
+            stage_info["mesh"] = {"ok": surface.report.get("ok"), "levels": p.mesh_levels}
+        except MeshError as e:  # the graph and S0 are kept (MeshStageError below)
+            mesh_error = str(e)
+            stage_info["mesh"] = {"ok": False, "levels": p.mesh_levels, "error": mesh_error}
     for k, v in stage_info.items():
         st.report.setdefault(k, {}).update({kk: vv for kk, vv in v.items() if kk not in ("seconds",)})
         if "seconds" in v:
@@ -420,4 +477,34 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
         "peak_rss_mb": max((s.get("peak_rss_mb") or 0) for s in st.report.values()) if st.report else None,
         "threads": os.environ.get("VASCSIM_THREADS") or None,
     }
+    report["warnings"] = _plausibility_warnings(report)
+    if mesh_error is not None:
+        report["mesh_error"] = mesh_error
+        raise MeshStageError(f"the mesh stage failed: {mesh_error}",
+                             ReconstructResult(g, verts, faces, ls.phi, None, report))
     return ReconstructResult(g, verts, faces, ls.phi, surface, report)
+
+
+MAX_INSIDE_FRACTION = 0.05  # vessels rarely fill more of a scan
+
+
+def _plausibility_warnings(report: dict) -> list[str]:
+    """Short lines on results that are possible but rarely right (``report["warnings"]``)."""
+    ls = report["stages"].get("levelset", {})
+    # what the intensity statistics left out (padding, bone in a CT: recon.levelset)
+    out = list(ls.get("statistics_notes") or [])
+    if ls.get("converged") is False:
+        out.append(f"the level set did not converge in {ls.get('iterations')} iterations "
+                   "(raise levelset.iterations, or check the vessel intensity statistics)")
+    c = report["counts"]
+    frac = c.get("inside_voxels", 0) / max(c.get("voxels", 1), 1)
+    if frac > MAX_INSIDE_FRACTION:
+        out.append(f"{100 * frac:.1f} % of the volume's voxels are inside the segmentation (vessels rarely fill "
+                   f"more than {100 * MAX_INSIDE_FRACTION:g} %): check the intensity statistics (bone, padding, "
+                   "an inverted or non-angiographic image) or crop the volume")
+    gs = report["graph"]
+    lim = max(10.0, 0.2 * gs["branches"])
+    if gs["cycles"] > lim:
+        out.append(f"the graph has {gs['cycles']} independent cycles for {gs['branches']} branches (more than "
+                   f"{lim:g}): touching vessels or noise merged into loops")
+    return out

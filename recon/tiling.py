@@ -879,7 +879,7 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
             x = x[:-1]  # periodic: last == first
         else:
             a, b = ch.d0, L - ch.d1
-            if b - a < 1e-6 * max(L, 1.0):
+            if b - a < 1e-6 * L:  # relative to the chain (was an absolute 1e-6 mm below 1 mm)
                 raise MeshError(
                     f"branch {ch.pieces[0].branch}: too short ({L:.3g} mm) for the joints at its ends; "
                     "merge it into the joint or lengthen it")

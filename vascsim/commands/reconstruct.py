@@ -17,8 +17,8 @@ def add_arguments(p):
     p.add_argument("--config", help="TOML file of stage parameters ([enhance], [levelset], [centerline], ...)")
     p.add_argument("--length-scale", metavar="F",
                    help="multiply every length parameter (the *_mm values, SDs, pruning and gap lengths, radius "
-                        "range) by F, after --config: for data whose unit or voxel is not CTA's; 'voxel' = the "
-                        "smallest spacing / 0.6 (the paper's settings per voxel)")
+                        "range, the mesh's section lengths) by F, after --config: for data whose unit or voxel is "
+                        "not CTA's; 'voxel' = the smallest spacing / 0.6 (the paper's settings per voxel)")
     p.add_argument("--levels", type=int, default=None,
                    help="Catmull-Clark levels of the smooth surface (default 2, or mesh_levels of --config)")
     p.add_argument("--no-mesh", action="store_true", help="stop after the graph (no smooth surface)")
@@ -83,9 +83,9 @@ def run(args) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from recon.errors import InputError
+    from recon.errors import InputError, VolumeError
     from recon.graph_io import write_graph_json
-    from recon.reconstruct import ReconstructParams, reconstruct
+    from recon.reconstruct import MeshStageError, ReconstructParams, reconstruct
     from recon.volume import read_volume
 
     from .._outdir import staged_output_dir
@@ -115,11 +115,18 @@ def run(args) -> int:
         if args.length_scale.strip().lower() != "voxel":
             scale = _floats(args.length_scale, "--length-scale", 1)[0]
             params = params.scaled_lengths(scale)  # InputError unless > 0
-    volume = read_volume(args.volume)
-    if args.length_scale and scale is None:
-        params = params.scaled_lengths(float(min(volume.spacing)) / PAPER_VOXEL_MM)
-    result = reconstruct(volume, params, progress=_Bars())
+    if not Path(args.volume).exists():     # before --out's folders are made (read_volume's words)
+        raise VolumeError(f"{Path(args.volume)}: no such file or folder")
+    # --out is refused (a file on its path, no permission) before the volume is read and segmented
+    mesh_failed = None
     with staged_output_dir(out, force=args.force) as tmp:
+        volume = read_volume(args.volume)
+        if args.length_scale and scale is None:
+            params = params.scaled_lengths(float(min(volume.spacing)) / PAPER_VOXEL_MM)
+        try:
+            result = reconstruct(volume, params, progress=_Bars())
+        except MeshStageError as e:  # keep the work: the --no-mesh outputs, the report saying why
+            result, mesh_failed = e.result, str(e)
         from recon.polymesh import PolyMesh, write_stl
 
         write_stl(PolyMesh.from_faces(result.isosurface_vertices, result.isosurface_faces), tmp / "isosurface.stl")
@@ -129,10 +136,23 @@ def run(args) -> int:
             write_mesh_outputs(result.surface, tmp, picture=not args.no_picture)
         write_graph_json(result.graph, tmp / "graph.json")
         (tmp / "report.json").write_text(json.dumps(result.report, indent=1, default=_json_default))
+    for w in result.report.get("warnings", []):
+        print(f"vascsim {NAME}: warning: {w}", file=sys.stderr)
     print(json.dumps({"out": str(out), "graph": result.report["graph"],
                       "seconds_total": result.report["seconds_total"],
-                      "seconds": {k: v["seconds"] for k, v in result.report["stages"].items()}}), file=sys.stdout)
+                      "seconds": {k: v["seconds"] for k, v in result.report["stages"].items() if "seconds" in v},
+                      **({"mesh_error": result.report.get("mesh_error")} if mesh_failed else {})}), file=sys.stdout)
+    if mesh_failed:
+        print(f"vascsim {NAME}: internal error: {_one_line(mesh_failed)}; wrote {out} without a surface "
+              "(graph.json, isosurface.stl, report.json): 'vascsim mesh' of its graph.json may retry it",
+              file=sys.stderr)
+        return 1
     return 0
+
+
+def _one_line(text: str, limit: int = 400) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _json_default(o):
