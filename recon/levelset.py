@@ -308,17 +308,37 @@ def _looks_like_hu(a: np.ndarray) -> bool:
     return bool(np.count_nonzero((a >= AIR_HU[0]) & (a <= AIR_HU[1])) >= 0.05 * a.size)
 
 
+def _apart_from_bone(image: np.ndarray, low: float, bone: float = BONE_HU) -> bool:
+    """Whether the voxels in ``(low, bone]`` lie mostly away from those above ``bone``: fewer
+    than half of them within two voxels of one (every second voxel looked at). Enhanced
+    vessels beside a spine are; a bone's own blurred edges and marrow, or a dense contrast's
+    partial volume, are not."""
+    from scipy import ndimage as ndi
+
+    sub = np.asarray(image[::2, ::2, ::2])
+    cls = (sub > low) & (sub <= bone)
+    n = np.count_nonzero(cls)
+    if n == 0:
+        return False
+    near = ndi.binary_dilation(sub > bone, structure=np.ones((3, 3, 3), bool))
+    return bool(np.count_nonzero(cls & near) < 0.5 * n)
+
+
 def _vessel_statistics(a: np.ndarray, tau: float, max_fraction: float = 0.15, upper_percentile: float = 99.5,
-                       notes: list | None = None):
+                       notes: list | None = None, *, image: np.ndarray | None = None, hu: bool = False,
+                       info: dict | None = None):
     """:func:`estimate_vessel_statistics` on a sample; also returns the Otsu chain's ``t_below``.
 
-    In a CT in Hounsfield units (:func:`_looks_like_hu`) whose bright class is bone (its median
-    above ``BONE_HU``: a spine or a skull is brighter than the contrast), the statistics are
-    taken again without the voxels above ``BONE_HU``; ``notes`` (a list) receives a line saying
-    so. The level set then grows through the vessels' range only and shrinks from the bone.
+    In a CT in Hounsfield units (:func:`_looks_like_hu`, or ``hu``: e.g. its air was written as
+    a padding value of -1000 or below) whose bright class is bone (its median above
+    ``BONE_HU``: a spine or a skull is brighter than the contrast), with a class of enhanced
+    blood below it (150-700 HU, well apart from the tissue and, with ``image`` (3-D), lying
+    away from the bone: :func:`_apart_from_bone`), the statistics are taken again without the
+    voxels above ``BONE_HU``; ``notes`` (a list) receives a line saying so and ``info`` (a
+    dict) ``upper_cut = BONE_HU``, which the level set's initial region leaves out.
     """
     t_below, t, sel = _otsu_chain(a, max_fraction)
-    if sel.size and float(np.median(sel)) > BONE_HU and _looks_like_hu(a):
+    if sel.size and float(np.median(sel)) > BONE_HU and (hu or _looks_like_hu(a)):
         soft = a[a <= BONE_HU]
         if soft.size >= 64 and soft.max() > soft.min():
             bone = float(np.median(sel))
@@ -326,13 +346,16 @@ def _vessel_statistics(a: np.ndarray, tau: float, max_fraction: float = 0.15, up
             below = soft[(soft > sb) & (soft <= st)]
             # below the bone, a class of contrast-enhanced blood, well apart from the tissue
             if (ss.size and below.size and 150.0 < float(np.median(ss)) <= BONE_HU
-                    and _separation(below, ss) >= MIN_SEPARATION):
+                    and _separation(below, ss) >= MIN_SEPARATION
+                    and (image is None or np.ndim(image) != 3 or _apart_from_bone(image, st))):
                 t_below, t, sel = sb, st, ss
+                if info is not None:
+                    info["upper_cut"] = BONE_HU
                 if notes is not None:
                     notes.append(f"the brightest class (median {bone:.0f} HU) looks like bone in a CT, with "
                                  f"contrast-enhanced blood below it (median {float(np.median(ss)):.0f} HU): the "
-                                 f"vessel statistics leave out the voxels above {BONE_HU:.0f} HU (set "
-                                 f"levelset.vessel_mean and init_threshold to override)")
+                                 f"vessel statistics and the initial region leave out the voxels above "
+                                 f"{BONE_HU:.0f} HU (set levelset.vessel_mean and init_threshold to override)")
     u = float(np.percentile(sel, upper_percentile)) if sel.size else float(a.max())
     if not u > t:
         raise VolumeError("the volume has no bright structure to segment (intensity statistics are degenerate)")
@@ -469,8 +492,12 @@ def thin_vessel_ridges(image: np.ndarray, spacing_zyx, *, floor: float, backgrou
     return out
 
 
-def _resolve_statistics(image, p: LevelSetParams, notes: list | None = None):
-    """``(m, sigma, threshold, t_below)``; ``t_below`` (see :func:`_otsu_chain`) is None unless estimated."""
+def _resolve_statistics(image, p: LevelSetParams, notes: list | None = None, *, volume=None,
+                        info: dict | None = None):
+    """``(m, sigma, threshold, t_below)``; ``t_below`` (see :func:`_otsu_chain`) is None unless estimated.
+
+    ``image`` gives the statistics (the voxels of a statistics mask, or the volume); ``volume``
+    (3-D) the spatial tests of the bone rule (:func:`_vessel_statistics`)."""
     m, sd, t = p.vessel_mean, p.vessel_sd, p.init_threshold
     k = math.sqrt(math.log(1.0 / p.balloon_tau))
     t_below = None
@@ -479,7 +506,9 @@ def _resolve_statistics(image, p: LevelSetParams, notes: list | None = None):
         if pad is not None and notes is not None:
             notes.append(f"{np.count_nonzero(np.asarray(image) == pad) / np.asarray(image).size:.0%} of the voxels "
                          f"hold the padding value {pad:g}: left out of the intensity statistics")
-        em, esd, et, t_below = _vessel_statistics(a, p.balloon_tau, notes=notes)
+        em, esd, et, t_below = _vessel_statistics(a, p.balloon_tau, notes=notes, info=info,
+                                                  image=volume if volume is not None else image,
+                                                  hu=pad is not None and pad <= AIR_HU[0] + 100.0)
         if m is None:
             m = em
             if t is None and sd is None:
@@ -630,10 +659,12 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         if sm.shape != img.shape or not sm.any():
             raise InputError(f"statistics_mask: expected a non-empty bool array of shape {img.shape}")
         stats_img = img[sm]
-    notes = []
-    m, sd, thr, t_below = _resolve_statistics(stats_img, params, notes)
+    notes, stat_info = [], {}
+    m, sd, thr, t_below = _resolve_statistics(stats_img, params, notes, volume=img, info=stat_info)
     if init_mask is None:
         init_mask = img >= thr
+        if "upper_cut" in stat_info:        # bone: not a seed of the contour
+            init_mask &= img <= np.float32(stat_info["upper_cut"])
     else:
         init_mask = np.asarray(init_mask, dtype=bool)
     n_init = int(np.count_nonzero(init_mask))

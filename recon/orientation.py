@@ -91,6 +91,8 @@ def choose_roots(g: VascularGraph, root_point=None) -> dict[int, int]:
         p = np.asarray(root_point, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise InputError(f"root={p.tolist()}: expected three finite coordinates x,y,z in mm")
+        if not g.branches:
+            raise InputError("root: the graph has no branch to root")
         gap, bid, _r = _nearest_centerline(g, p)
         r = max(float(b.radii.max()) for b in g.branches.values())
         reach = _root_reach(r)
@@ -102,8 +104,8 @@ def choose_roots(g: VascularGraph, root_point=None) -> dict[int, int]:
             q = p * np.array([-1.0, -1.0, 1.0])
             gap_q, _bid, _r_q = _nearest_centerline(g, q)
             if gap_q <= reach:
-                msg += (f"; it looks like RAS coordinates (3D Slicer): the LPS point "
-                        f"{','.join(f'{v:g}' for v in q)} is {gap_q:.3g} mm from a vessel")
+                msg += (f"; it looks like RAS coordinates (3D Slicer): the LPS point is {gap_q:.3g} mm from "
+                        f"a vessel, --root={','.join(f'{v:g}' for v in q)}")
             raise InputError(msg)
         comp = next(nodes for nodes, br in comps if bid in br)
         ids = list(comp)

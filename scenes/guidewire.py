@@ -132,7 +132,8 @@ class WireParams:
             v = getattr(self, f)
             if v is None and f == "tip_friction":
                 continue
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if isinstance(v, (bool, np.bool_)) or not (isinstance(v, (int, float, np.integer, np.floating))
+                                                       and math.isfinite(v) and v >= 0):
                 raise InputError(f"wire {self.name!r}: {f}={v!r}, expected a friction coefficient >= 0")
         if self.segment_length_mm < self.outer_diameter_mm:
             raise InputError(
@@ -247,8 +248,9 @@ def guidewire_spec(wire: WireParams, *, prefix: str = "wire", tip_contact: dict 
     The tip geoms have the friction ``wire.tip_friction_value``, and contact dimension 1 where it
     is 0. ``tip_contact`` (``priority``, ``solref``, ``solimp``; a scene's, see
     :func:`scenes.mjcf.tip_contact`) makes them outrank the walls, so that a tip contact takes
-    the tip's friction and condim, with the walls' stiffness; without it, or where the tip's
-    friction is the shaft's, the walls decide every wire contact.
+    the tip's friction and condim, with the walls' stiffness (also where it equals the shaft's:
+    a frictionless preset stays frictionless at its tip); without it, or with ``tip_friction``
+    None, the walls decide every wire contact.
     """
     import mujoco
 
@@ -263,7 +265,8 @@ def guidewire_spec(wire: WireParams, *, prefix: str = "wire", tip_contact: dict 
     mat = spec.add_material(name=f"{prefix}_mat", rgba=[0.15, 0.15, 0.17, 1.0], specular=0.6, shininess=0.6)
     tipmat = spec.add_material(name=f"{prefix}_tipmat", rgba=[0.85, 0.55, 0.1, 1.0], specular=0.6)
 
-    own_tip = wire.tip_friction_value != wire.friction
+    # a tip with a coefficient of its own takes it whatever the walls' (tip_contact); None: the shaft's
+    own_tip = wire.tip_friction is not None
 
     def geom(body, i, tip):
         mu = wire.tip_friction_value if tip else wire.friction

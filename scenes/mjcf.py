@@ -169,8 +169,8 @@ def tip_contact(options: SceneOptions, wire: WireParams) -> dict | None:
     """Contact parameters that make the guidewire's tip geoms outrank the walls
     (``priority`` ``TIP_PRIORITY``) with the walls' stiffness (``solref``, ``solimp``), so that a
     tip contact takes the tip's own friction (:attr:`WireParams.tip_friction`; frictionless tips
-    make one-row contacts); None where the tip's friction is the shaft's."""
-    if wire.tip_friction_value == wire.friction:
+    make one-row contacts); None where the wire's tip has no coefficient of its own."""
+    if wire.tip_friction is None:
         return None
     return {"priority": TIP_PRIORITY, "solref": [options.contact_timeconst_s, options.contact_dampratio],
             "solimp": options.wall_solimp(0.5 * wire.outer_diameter_mm * MM)}

@@ -348,7 +348,9 @@ def _guidewire(stage, wire, inlet):
     carriage = body("/World/Guidewire/carriage", base, m_seg, shape=False)
     segs = [body(f"/World/Guidewire/seg_{i}", base + i * l * t, m_seg) for i in range(wire.segments)]
     # physics materials of the wire: the shaft's friction, and the soft tip's where it has its
-    # own (the presets' hydrophilic tips: 0; in the MJCF the tip then outranks the walls)
+    # own (the presets' hydrophilic tips: 0; in the MJCF the tip then outranks the walls, so its
+    # coefficient is the contact's; UsdPhysics states no combine rule, and an engine that averages
+    # the two materials, as PhysX does by default, gives a tip contact half the walls' friction)
     fr_tip = wire.tip_friction_value
     for name, mu, sel in (("WirePhysics", wire.friction, range(wire.segments - wire.tip_segments)),
                           ("WireTipPhysics", fr_tip, range(wire.segments - wire.tip_segments, wire.segments))):

@@ -67,6 +67,17 @@ def test_tip_friction_of_the_hydrophilic_tip():
     for bad in (-0.1, float("nan"), float("inf"), True, "0"):
         with pytest.raises(InputError, match="tip_friction"):
             wire_preset("0.014", tip_friction=bad)
+    # numpy numbers are numbers
+    assert wire_preset("0.014", friction=np.float32(0.1), tip_friction=np.int64(0)).tip_friction == 0
+    # a frictionless preset stays frictionless at its tip: the tip still outranks the walls
+    from scenes.mjcf import SceneOptions, tip_contact
+
+    w0 = wire_preset("0.018", friction=0.0)
+    tc = tip_contact(SceneOptions(), w0)
+    assert tc is not None and tc["priority"] == 2
+    m = guidewire_spec(w0, tip_contact=tc).compile()
+    tip = [m.geom(f"wire_geom{i}").id for i in range(w0.segments - w0.tip_segments, w0.segments)]
+    assert np.all(m.geom_priority[tip] == 2) and np.all(m.geom_condim[tip] == 1)
 
 
 @pytest.mark.parametrize("joint", ["hinge", "ball"])

@@ -113,3 +113,40 @@ def test_segment_levelset_reports_the_notes():
     inside = res.phi < 0
     # the tube (radius 5 voxels) and not the background is inside
     assert 0.5 * np.pi * 25 * 24 < inside.sum() < 2.0 * np.pi * 25 * 24
+
+
+def test_bone_is_not_segmented_and_masked_air_still_says_ct():
+    """With the bone rule, the spine seeds no contour (it would keep its strong edge); a CT whose
+    air outside the body was written as exactly -1024 (a padding value) is still read as HU."""
+    from recon.levelset import LevelSetParams, segment_levelset
+
+    v, aorta = _ct_body()
+    z, y, x = np.indices(v.shape)
+    spine = (y - 64) ** 2 + (x - 48) ** 2 <= 9 ** 2
+    for name, img in (("air noisy", v), ("air -1024", np.where(v < -900, -1024.0, v))):
+        res = segment_levelset(img.astype(np.float32), (1.0, 1.0, 1.0), LevelSetParams(iterations=200))
+        inside = res.phi < 0
+        assert inside[aorta].mean() > 0.9, name
+        assert inside[spine].mean() < 0.05, name
+        assert any("bone" in n for n in res.report["statistics_notes"]), name
+
+
+def test_dense_contrast_beside_bone_is_not_cut():
+    """Contrast at 900 HU (above the bone cut) beside a spine with a 1200 HU shell and a 250 HU
+    marrow: the class below 700 HU is the bone's own marrow and blurred edges, next to the bone,
+    so the rule does not fire and the vessels keep their statistics."""
+    from scipy import ndimage as ndi
+
+    rng = np.random.default_rng(3)
+    shape = (32, 96, 96)
+    z, y, x = np.indices(shape)
+    v = np.full(shape, -1000.0)
+    v[(y - 48) ** 2 + (x - 48) ** 2 <= 40 ** 2] = 40.0
+    v[(y - 40) ** 2 + (x - 48) ** 2 <= 7 ** 2] = 900.0
+    r2 = (y - 66) ** 2 + (x - 48) ** 2
+    v[r2 <= 10 ** 2] = 1200.0
+    v[r2 <= 7 ** 2] = 250.0
+    v = ndi.gaussian_filter(v, 1.0) + rng.normal(0, 15, shape)
+    notes = []
+    m, sd, t, _ = _vessel_statistics(_statistics_sample(v)[0], 0.2, notes=notes, image=v)
+    assert notes == [] and t > 300.0

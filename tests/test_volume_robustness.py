@@ -55,7 +55,7 @@ def test_root_in_ras_coordinates_suggests_the_lps_point():
     with pytest.raises(InputError) as e:
         orient_graph(g, root_point=[-61.0, -80.0, 10.0])  # node a given in RAS (x, y negated), 1 mm off
     msg = _one_line(e)
-    assert "looks like RAS" in msg and "LPS point 61,80,10" in msg
+    assert "looks like RAS" in msg and "--root=61,80,10" in msg
     og, rep = orient_graph(g, root_point=[61.0, 80.0, 10.0])
     assert a in [r["node"] for r in rep["roots"]]
 
