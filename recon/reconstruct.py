@@ -362,6 +362,8 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
 
     t_all = time.perf_counter()
     validate_volume(volume)
+    if p_root := params.root_mm:
+        _check_root_in_volume(volume, p_root)
     _init_warp_quietly()
     p = params
     h = volume.spacing_zyx
@@ -483,6 +485,33 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
         raise MeshStageError(f"the mesh stage failed: {mesh_error}",
                              ReconstructResult(g, verts, faces, ls.phi, None, report))
     return ReconstructResult(g, verts, faces, ls.phi, surface, report)
+
+
+ROOT_MARGIN_MM = 20.0  # a root may lie this far outside the scanned box (an inlet at its border)
+
+
+def _check_root_in_volume(volume: Volume, root) -> None:
+    """Refuse, before any work, a root point (ITK/LPS mm) farther than ``ROOT_MARGIN_MM`` outside
+    the volume's box, saying when ``(-x, -y, z)`` (the point read as RAS) is inside it. The
+    orientation stage checks the distance to the centerlines (``recon.orientation``)."""
+    n = np.asarray(volume.shape[::-1], float) - 1.0          # (x, y, z) index extent
+    h = np.asarray(volume.spacing, float)
+
+    def outside(pt) -> float:
+        idx = volume.physical_to_index(np.asarray(pt, float))
+        over = np.maximum(0.0, np.maximum(-idx, idx - n)) * h   # mm past the box, per index axis
+        return float(np.linalg.norm(over))
+
+    d = outside(root)
+    if d <= ROOT_MARGIN_MM:
+        return
+    pt = ",".join(f"{v:g}" for v in root)
+    msg = (f"root={pt}: the point is {d:.4g} mm outside the scanned volume (coordinates are ITK/LPS mm, "
+           f"as the volume's header places its voxels)")
+    q = np.asarray(root, float) * np.array([-1.0, -1.0, 1.0])
+    if outside(q) <= ROOT_MARGIN_MM:
+        msg += f"; it looks like RAS coordinates (3D Slicer): in LPS, --root={','.join(f'{v:g}' for v in q)}"
+    raise InputError(msg)
 
 
 MAX_INSIDE_FRACTION = 0.05  # vessels rarely fill more of a scan

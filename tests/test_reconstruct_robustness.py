@@ -204,3 +204,28 @@ def test_out_under_a_file_is_refused_before_the_volume_is_read(tmp_path, y_npz, 
     assert main(["reconstruct", str(y_npz), "--out", str(f / "sub")]) == 2
     err = capfd.readouterr().err.strip()
     assert "\n" not in err and "--out" in err and "is a file" in err, err
+
+
+def test_root_outside_the_scan_is_refused_before_any_work():
+    """A --root far outside the scanned box stops at once (not after the level set), and a
+    point in RAS (x, y negated, as 3D Slicer shows it) gets the LPS point to type instead."""
+    from recon.reconstruct import ReconstructParams, reconstruct
+    from recon.volume import Volume
+
+    rng = np.random.default_rng(0)
+    # LPS box x -100..-70, y -50..-20, z 0..29 (direction flips x and y, as the vmtk aorta's)
+    vol = Volume(rng.normal(100, 10, (30, 31, 31)).astype(np.float32), spacing=(1, 1, 1),
+                 origin=(-70.0, -20.0, 0.0), direction=np.diag([-1.0, -1.0, 1.0]))
+    t0 = time.perf_counter()
+    with pytest.raises(InputError) as e:
+        reconstruct(vol, replace(ReconstructParams(), root_mm=(85.0, 35.0, 10.0)))
+    msg = str(e.value)
+    assert "outside the scanned volume" in msg and "--root=-85,-35,10" in msg and "\n" not in msg
+    with pytest.raises(InputError, match="outside the scanned volume") as e:
+        reconstruct(vol, replace(ReconstructParams(), root_mm=(1000.0, 0.0, 0.0)))
+    assert "RAS" not in str(e.value)
+    assert time.perf_counter() - t0 < 5.0
+    # within the margin of the box (an inlet at its border) is not refused here
+    from recon.reconstruct import _check_root_in_volume
+
+    _check_root_in_volume(vol, (-85.0, -35.0, -15.0))
