@@ -224,12 +224,15 @@ def _padding_value(image: np.ndarray, a: np.ndarray, *, fill_fraction: float = 0
     return v if np.count_nonzero(kept) >= 0.5 * np.count_nonzero(fill) else None
 
 
-def _statistics_sample(image: np.ndarray, sample: int = 4_000_000) -> tuple[np.ndarray, float | None]:
+def _statistics_sample(image: np.ndarray, sample: int = 4_000_000) -> tuple[np.ndarray, float | None, float]:
     """The intensity sample of :func:`_intensity_sample` without the padding value
-    (:func:`_padding_value`), and that value (None: no padding)."""
+    (:func:`_padding_value`), that value (None: no padding) and its share of the sample."""
     a = _intensity_sample(image, sample)
     pad = _padding_value(np.asarray(image), a)
-    return (a[a != pad] if pad is not None else a), pad
+    if pad is None:
+        return a, None, 0.0
+    kept = a[a != pad]
+    return kept, pad, 1.0 - kept.size / a.size
 
 
 def _separation(lower: np.ndarray, upper: np.ndarray) -> float:
@@ -502,10 +505,10 @@ def _resolve_statistics(image, p: LevelSetParams, notes: list | None = None, *, 
     k = math.sqrt(math.log(1.0 / p.balloon_tau))
     t_below = None
     if m is None or (sd is None and t is None):
-        a, pad = _statistics_sample(image, 4_000_000)
+        a, pad, share = _statistics_sample(image, 4_000_000)
         if pad is not None and notes is not None:
-            notes.append(f"{np.count_nonzero(np.asarray(image) == pad) / np.asarray(image).size:.0%} of the voxels "
-                         f"hold the padding value {pad:g}: left out of the intensity statistics")
+            notes.append(f"{share:.0%} of the voxels hold the padding value {pad:g}: left out of the intensity "
+                         f"statistics")
         em, esd, et, t_below = _vessel_statistics(a, p.balloon_tau, notes=notes, info=info,
                                                   image=volume if volume is not None else image,
                                                   hu=pad is not None and pad <= AIR_HU[0] + 100.0)

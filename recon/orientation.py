@@ -58,18 +58,13 @@ ROOT_REACH_MIN_MM = 5.0
 
 
 def _nearest_centerline(g: VascularGraph, p: np.ndarray):
-    """(distance mm, branch id, radius mm there) of the centerline point nearest to ``p``."""
-    best = (np.inf, None, 0.0)
+    """(distance mm, branch id) of the centerline point nearest to ``p``."""
+    best = (np.inf, None)
     for b in g.branches.values():
-        d = np.linalg.norm(b.points - p, axis=1)
-        k = int(np.argmin(d))
-        if d[k] < best[0]:
-            best = (float(d[k]), b.id, float(b.radii[k]))
+        d = float(np.linalg.norm(b.points - p, axis=1).min())
+        if d < best[0]:
+            best = (d, b.id)
     return best
-
-
-def _root_reach(radius: float) -> float:
-    return max(ROOT_REACH_RADII * radius, ROOT_REACH_MIN_MM)
 
 
 def choose_roots(g: VascularGraph, root_point=None) -> dict[int, int]:
@@ -93,16 +88,16 @@ def choose_roots(g: VascularGraph, root_point=None) -> dict[int, int]:
             raise InputError(f"root={p.tolist()}: expected three finite coordinates x,y,z in mm")
         if not g.branches:
             raise InputError("root: the graph has no branch to root")
-        gap, bid, _r = _nearest_centerline(g, p)
+        gap, bid = _nearest_centerline(g, p)
         r = max(float(b.radii.max()) for b in g.branches.values())
-        reach = _root_reach(r)
+        reach = max(ROOT_REACH_RADII * r, ROOT_REACH_MIN_MM)
         if gap > reach:
             pt = ",".join(f"{v:g}" for v in p)
             msg = (f"root={pt}: the point is {gap:.4g} mm from the nearest vessel centerline (at most "
                    f"{reach:.3g} mm expected: {ROOT_REACH_RADII:g} times the largest radius, {r:.3g} mm, at "
                    f"least {ROOT_REACH_MIN_MM:g} mm; coordinates are ITK/LPS mm)")
             q = p * np.array([-1.0, -1.0, 1.0])
-            gap_q, _bid, _r_q = _nearest_centerline(g, q)
+            gap_q, _bid = _nearest_centerline(g, q)
             if gap_q <= reach:
                 msg += (f"; it looks like RAS coordinates (3D Slicer): the LPS point is {gap_q:.3g} mm from "
                         f"a vessel, --root={','.join(f'{v:g}' for v in q)}")

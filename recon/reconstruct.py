@@ -362,10 +362,10 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
 
     t_all = time.perf_counter()
     validate_volume(volume)
-    if p_root := params.root_mm:
-        _check_root_in_volume(volume, p_root)
-    _init_warp_quietly()
     p = params
+    if p.root_mm is not None:
+        _check_root_in_volume(volume, p.root_mm)
+    _init_warp_quietly()
     h = volume.spacing_zyx
     image = np.asarray(volume.array, dtype=np.float32)
     st = _Stages(progress)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["round_cone_sdf", "point_segment_distance", "rotation_minimizing_frames",
+__all__ = ["round_cone_sdf", "segment_parameter", "point_segment_distance", "rotation_minimizing_frames",
            "quat_z_to", "candidate_pairs", "union_sdf", "min_capsule_clearance"]
 
 
@@ -52,13 +52,18 @@ def round_cone_sdf(x, a, b, ra, rb):
     return np.where(contained, np.minimum(d_a, d_b), d)
 
 
-def point_segment_distance(x, a, b):
-    """Distance from points to segments, ``(n,)``; rows of ``x``, ``a``, ``b`` are paired."""
+def segment_parameter(x, a, b):
+    """Parameter ``t`` in [0, 1] of the point of segment ``a``-``b`` nearest to ``x`` (broadcast)."""
     ab = b - a
     den = np.einsum("...i,...i->...", ab, ab)
     t = np.einsum("...i,...i->...", x - a, ab) / np.where(den > 0, den, 1.0)
-    t = np.clip(t, 0.0, 1.0)
-    return np.linalg.norm(x - (a + t[..., None] * ab), axis=-1)
+    return np.clip(t, 0.0, 1.0)
+
+
+def point_segment_distance(x, a, b):
+    """Distance from points to segments, ``(n,)``; rows of ``x``, ``a``, ``b`` are paired."""
+    t = segment_parameter(x, a, b)
+    return np.linalg.norm(x - (a + t[..., None] * (b - a)), axis=-1)
 
 
 def rotation_minimizing_frames(points, tangents, up0=None):

@@ -27,6 +27,7 @@ import numpy as np
 from recon.errors import InputError
 
 from .guidewire import WireParams, wire_preset
+from ._geometry import segment_parameter
 from .mjcf import PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, write_mjcf
 from .proxies import (ProxyParams, centerline_sections, densify_sections, junction_sections, lumen_deviation,
                       lumen_proxies, refine_sections, ring_points, wall_proxies, wall_radius)
@@ -371,10 +372,9 @@ def tip_progress(point, lumen, dist) -> float:
     the proxy whose surface is nearest, its axis parameter interpolated between ``dist`` (from
     :func:`path_distances`) of its two ends."""
     x = np.asarray(point, float)
-    ab = lumen.p1 - lumen.p0
-    den = np.einsum("ij,ij->i", ab, ab)
-    u = np.clip(np.einsum("ij,ij->i", x - lumen.p0, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    gap = np.linalg.norm(x - (lumen.p0 + u[:, None] * ab), axis=1) - (lumen.r0 + u * (lumen.r1 - lumen.r0))
+    u = segment_parameter(x, lumen.p0, lumen.p1)
+    axis = lumen.p0 + u[:, None] * (lumen.p1 - lumen.p0)
+    gap = np.linalg.norm(x - axis, axis=1) - (lumen.r0 + u * (lumen.r1 - lumen.r0))
     j = int(np.argmin(gap))
     return float(dist[j, 0] + u[j] * (dist[j, 1] - dist[j, 0]))
 

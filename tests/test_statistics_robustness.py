@@ -25,7 +25,7 @@ def test_zero_padding_is_left_out_of_the_statistics():
     ref = estimate_vessel_statistics(a)
     got = estimate_vessel_statistics(padded)
     np.testing.assert_allclose(got, ref, rtol=0.03)
-    sample, pad = _statistics_sample(padded)
+    sample, pad, _share = _statistics_sample(padded)
     assert pad == 0.0 and not np.any(sample == 0.0)
     # CT's out-of-field value around a round field of view is padding too
     ct = a - 1100.0
@@ -77,7 +77,7 @@ def test_bone_brighter_than_the_contrast_is_left_out_in_a_ct():
     statistics leave the bone out and the threshold lies between tissue and contrast."""
     v, aorta = _ct_body()
     notes = []
-    a, pad = _statistics_sample(v)
+    a, pad, _share = _statistics_sample(v)
     m, sd, t, _ = _vessel_statistics(a, 0.2, notes=notes)
     assert 40.0 < t < 400.0 and 250.0 < m < BONE_HU
     assert len(notes) == 1 and "bone" in notes[0]

@@ -195,14 +195,13 @@ def lean_model(scene: Scene, *, check_steps: int = 60):
 
 def wire_tip_contact(model) -> dict | None:
     """The ``tip_contact`` of :func:`scenes.guidewire.guidewire_spec` that built ``model``'s wire
-    (read from its last geom, the tip's; None where the tip does not outrank the walls)."""
+    (read from the geom of the tip site's segment; None where the tip does not outrank the walls)."""
     import mujoco
 
-    ids = [i for i in range(model.ngeom) if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) or "")
-           .startswith("wire/wire_geom")]
-    if not ids:
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "wire/wire_tip")
+    if site < 0 or model.body_geomnum[model.site_bodyid[site]] == 0:
         return None
-    tip = max(ids, key=lambda i: int(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i).rsplit("geom", 1)[1]))
+    tip = model.body_geomadr[model.site_bodyid[site]]     # the last segment's capsule
     if model.geom_priority[tip] <= 0:
         return None
     return {"priority": int(model.geom_priority[tip]), "solref": model.geom_solref[tip].tolist(),
