@@ -226,9 +226,13 @@ class VascularGraph:
     def validate(self, *, merge_tol_mm: float = 1e-9) -> "VascularGraph":
         """Check the graph and normalise it in place; returns ``self``.
 
-        * NaN/Inf coordinates or radii, non-positive radii, unknown node ids and
-          branches with fewer than two distinct points raise :class:`GraphError`;
+        * NaN/Inf coordinates or radii, non-positive radii and unknown node ids raise
+          :class:`GraphError`, and so does a graph whose every branch has zero length;
         * consecutive duplicate points (zero-length segments) are merged;
+        * a zero-length branch (all its points within ``merge_tol_mm`` of one point: a
+          hand-traced child sample on its parent, also at a junction) is contracted: it is
+          dropped and its two nodes become one (the source's id), so the branches of both
+          meet there;
         * the end points of each branch are snapped onto its nodes;
         * isolated nodes (no branch) are dropped.
         """
@@ -237,21 +241,9 @@ class VascularGraph:
         for n, p in self.nodes.items():
             if p.shape != (3,) or not np.all(np.isfinite(p)):
                 raise GraphError(f"node {n}: position {p.tolist()} is not a finite 3-vector")
+        self._check_branch_fields()
+        self._contract_zero_length(merge_tol_mm)
         for b in self.branches.values():
-            if b.source not in self.nodes:
-                raise GraphError(f"branch {b.id}: source node {b.source} does not exist")
-            if b.target not in self.nodes:
-                raise GraphError(f"branch {b.id}: target node {b.target} does not exist")
-            if b.points.ndim != 2 or b.points.shape[1:] != (3,) or b.radii.shape != (len(b.points),):
-                raise GraphError(f"branch {b.id}: points {b.points.shape} and radii {b.radii.shape} "
-                                 "must be (n, 3) and (n,)")
-            if not np.all(np.isfinite(b.points)):
-                raise GraphError(f"branch {b.id}: points contain NaN or Inf")
-            if not np.all(np.isfinite(b.radii)):
-                raise GraphError(f"branch {b.id}: radii contain NaN or Inf")
-            if np.any(b.radii <= 0):
-                i = int(np.argmin(b.radii))
-                raise GraphError(f"branch {b.id}: radius {b.radii[i]:g} mm at point {i} is not positive")
             pts = b.points.copy()
             pts[0] = self.nodes[b.source]
             pts[-1] = self.nodes[b.target]
@@ -279,6 +271,58 @@ class VascularGraph:
         used = {b.source for b in self.branches.values()} | {b.target for b in self.branches.values()}
         self.nodes = {n: p for n, p in self.nodes.items() if n in used}
         return self
+
+    def _check_branch_fields(self) -> None:
+        """The per-branch refusals that come before any geometry (missing nodes, NaN, radii)."""
+        for b in self.branches.values():
+            if b.source not in self.nodes:
+                raise GraphError(f"branch {b.id}: source node {b.source} does not exist")
+            if b.target not in self.nodes:
+                raise GraphError(f"branch {b.id}: target node {b.target} does not exist")
+            if b.points.ndim != 2 or b.points.shape[1:] != (3,) or b.radii.shape != (len(b.points),):
+                raise GraphError(f"branch {b.id}: points {b.points.shape} and radii {b.radii.shape} "
+                                 "must be (n, 3) and (n,)")
+            if not np.all(np.isfinite(b.points)):
+                raise GraphError(f"branch {b.id}: points contain NaN or Inf")
+            if not np.all(np.isfinite(b.radii)):
+                raise GraphError(f"branch {b.id}: radii contain NaN or Inf")
+            if np.any(b.radii <= 0):
+                i = int(np.argmin(b.radii))
+                raise GraphError(f"branch {b.id}: radius {b.radii[i]:g} mm at point {i} is not positive")
+
+    def _contract_zero_length(self, tol: float) -> None:
+        """Drop the branches whose points (ends snapped onto their nodes) all lie within ``tol``
+        of each other, merging each one's target node into its source (union-find, so chains of
+        them collapse onto one node); the other branches are re-pointed and their end points
+        snapped onto the kept node."""
+        zero = []
+        for b in self.branches.values():
+            pts = np.vstack([self.nodes[b.source], b.points, self.nodes[b.target]])
+            if float(np.linalg.norm(pts - pts[0], axis=1).max()) <= tol:
+                zero.append(b.id)
+        if not zero:
+            return
+        if len(zero) == len(self.branches):
+            b = self.branches[zero[0]]
+            raise GraphError(f"the graph has no branch of positive length: branch {b.id} has fewer than 2 "
+                             f"distinct points (source {b.source}, target {b.target})")
+        parent = {n: n for n in self.nodes}
+
+        def find(a):
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        for bid in zero:
+            b = self.branches.pop(bid)
+            ra, rb = find(b.source), find(b.target)
+            if ra != rb:
+                parent[rb] = ra
+        for b in self.branches.values():
+            b.source, b.target = find(b.source), find(b.target)
+            b.points = b.points.copy()
+            b.points[0], b.points[-1] = self.nodes[b.source], self.nodes[b.target]
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict:
