@@ -27,7 +27,7 @@ from .graph import VascularGraph
 from .units import to_mm_factor
 
 __all__ = ["read_graph", "write_graph", "read_graph_json", "write_graph_json", "read_swc",
-           "write_swc", "read_vtp_centerlines", "graph_to_dict", "graph_from_dict"]
+           "write_swc", "read_swc_samples", "read_vtp_centerlines", "segments_to_graph", "graph_to_dict", "graph_from_dict"]
 
 
 # --------------------------------------------------------------------------- JSON
@@ -109,14 +109,10 @@ def _int_field(text: str) -> int:
         return int(float(text))
 
 
-def read_swc(path, *, units: str = "mm") -> VascularGraph:
-    """Read an SWC file (``id type x y z radius parent``) as a directed graph.
-
-    Samples with parent -1 are roots; samples whose child count is not 1 (and
-    roots) become graph nodes, the chains between them branches. Duplicate
-    consecutive samples are merged by :meth:`VascularGraph.validate`.
-    """
-    scale = to_mm_factor(units)
+def _swc_rows(path):
+    """The checked samples of an SWC file: ``rows`` (tuples ``id, type, x, y, z, radius, parent`` in
+    the file's unit), ``ids`` (id -> row index) and ``children`` (id -> child ids), refusing
+    non-numeric, non-finite or non-positive values, repeated ids, missing parents and parent cycles."""
     rows = []
     with open(path, encoding=_text_encoding(path), errors="replace") as f:
         for ln, line in enumerate(f, 1):
@@ -162,6 +158,37 @@ def read_swc(path, *, units: str = "mm") -> VascularGraph:
         cyc = sorted(sid for sid in ids if sid not in seen)
         raise GraphError(f"{path}: {len(cyc)} SWC sample(s) have parent links in a cycle that never reaches a root "
                          f"(parent -1), e.g. ids {cyc[:5]}")
+    return rows, ids, children
+
+
+def read_swc_samples(path, *, units: str = "mm") -> dict:
+    """The raw samples of an SWC file, in mm, without building a graph (the true lumen of a
+    traced tree is the union of round cones between each sample and its parent).
+
+    Returns
+    -------
+    dict with ``id`` (n,) int64, ``type`` (n,) int64, ``xyz`` (n, 3) float64 mm,
+    ``radius`` (n,) float64 mm, ``parent`` (n,) int64 row index of the parent (-1 for a root).
+    The same checks as :func:`read_swc` apply (one-line :class:`GraphError`)."""
+    scale = to_mm_factor(units)
+    rows, ids, _ = _swc_rows(path)
+    a = np.array([r[2:6] for r in rows], dtype=np.float64) * scale
+    return {"id": np.array([r[0] for r in rows], dtype=np.int64),
+            "type": np.array([r[1] for r in rows], dtype=np.int64),
+            "xyz": a[:, :3], "radius": a[:, 3],
+            "parent": np.array([ids[r[6]] if r[6] != -1 else -1 for r in rows], dtype=np.int64)}
+
+
+def read_swc(path, *, units: str = "mm") -> VascularGraph:
+    """Read an SWC file (``id type x y z radius parent``) as a directed graph.
+
+    Samples with parent -1 are roots; samples whose child count is not 1 (and
+    roots) become graph nodes, the chains between them branches. Duplicate
+    consecutive samples are merged, and a branch of coincident samples only (a child traced
+    on its parent, also at a junction) is contracted, by :meth:`VascularGraph.validate`.
+    """
+    scale = to_mm_factor(units)
+    rows, ids, children = _swc_rows(path)
     pos = {r[0]: np.array(r[2:5]) * scale for r in rows}
     rad = {r[0]: r[5] * scale for r in rows}
     typ = {r[0]: r[1] for r in rows}
@@ -257,6 +284,11 @@ def read_vtp_centerlines(path, *, units: str = "mm", radius_array: str = "Maximu
     graph built so far while it stays within ``merge_tol`` times the local radius
     of it, and leaves it at a new joint. The result keeps the polyline direction
     (inlet first) as the flow direction.
+
+    A file of short cells that share their points (SimVascular / the Vascular Model
+    Repository write one two-point line per segment, with ``GlobalNodeId``) is a graph
+    already: its cells are chained through the points they share, a point used by one cell
+    or by three or more being a node (:func:`segments_to_graph`).
     """
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
@@ -293,7 +325,90 @@ def read_vtp_centerlines(path, *, units: str = "mm", radius_array: str = "Maximu
     polylines = [p for p in polylines if len(p) >= 2]
     if not polylines:
         raise GraphError(f"{path}: no polylines")
+    if np.median([len(p) for p in polylines]) <= 2 and len(polylines) > 1:
+        # one cell per segment: the shared point ids (or coincident points) are the topology
+        upts, first, ids = np.unique(pts, axis=0, return_index=True, return_inverse=True)
+        ids = ids.reshape(-1)
+        if np.bincount(np.concatenate([ids[p] for p in polylines])).max() > 1:
+            return segments_to_graph(upts, rad[first], [ids[p] for p in polylines], source=str(path))
     return merge_polylines([(pts[p], rad[p]) for p in polylines], merge_tol=merge_tol)
+
+
+def segments_to_graph(points, radii, cells, *, source: str = "segments") -> VascularGraph:
+    """A graph from cells (point-id sequences) that share their points.
+
+    Parameters
+    ----------
+    points : (n, 3) float64, mm
+    radii : (n,) float64, mm
+    cells : list of (m,) int
+        Point ids of each cell (a segment or a polyline), in the written direction.
+    source : str
+        Named in errors.
+
+    Returns
+    -------
+    VascularGraph
+        A node at each point that is not shared by exactly two cell edges (ends, joints),
+        a branch per chain between nodes (a closed chain of its own gets one node). Each branch
+        runs the way most of its edges were written (VMTK writes inlet to outlet).
+    """
+    points = np.asarray(points, np.float64)
+    radii = np.asarray(radii, np.float64)
+    edges = np.concatenate([np.stack([c[:-1], c[1:]], axis=1) for c in cells if len(c) >= 2])
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    if not len(edges):
+        raise GraphError(f"{source}: no segment of two distinct points")
+    # drop repeated edges (a segment written twice)
+    key = np.sort(edges, axis=1)
+    _, first = np.unique(key, axis=0, return_index=True)
+    edges = edges[np.sort(first)]
+    nbr: dict[int, list[tuple[int, int]]] = {}
+    for e, (a, b) in enumerate(edges):
+        nbr.setdefault(int(a), []).append((int(b), e))
+        nbr.setdefault(int(b), []).append((int(a), e))
+    used = np.zeros(len(edges), bool)
+    g = VascularGraph()
+    node_of: dict[int, int] = {}
+
+    def node(pid):
+        if pid not in node_of:
+            node_of[pid] = g.add_node(points[pid])
+        return node_of[pid]
+
+    def walk(start, e0, nxt):
+        chain, fwd = [start], 0
+        cur, e = start, e0
+        while True:
+            used[e] = True
+            fwd += 1 if int(edges[e, 0]) == cur else -1
+            cur = nxt
+            chain.append(cur)
+            if len(nbr[cur]) != 2 or cur == start:
+                return chain, fwd
+            (n1, e1), (n2, e2) = nbr[cur]
+            nxt, e = (n1, e1) if not used[e1] else (n2, e2)
+            if used[e]:
+                return chain, fwd
+
+    def add(chain, fwd):
+        chain = chain if fwd >= 0 else chain[::-1]
+        ids = np.asarray(chain)
+        if len(np.unique(ids)) < 2:
+            return
+        g.add_branch(node(chain[0]), node(chain[-1]), points[ids], radii[ids])
+
+    for pid in sorted(nbr):                       # chains from the nodes (ends, joints)
+        if len(nbr[pid]) == 2:
+            continue
+        for q, e in nbr[pid]:
+            if not used[e]:
+                add(*walk(pid, e, q))
+    for e in np.nonzero(~used)[0]:                # closed chains with no node
+        if not used[e]:
+            a, b = int(edges[e, 0]), int(edges[e, 1])
+            add(*walk(a, int(e), b))
+    return g.validate()
 
 
 def merge_polylines(polylines, *, merge_tol: float = 0.5) -> VascularGraph:

@@ -45,7 +45,7 @@ import numpy as np
 from .errors import InputError, VolumeError
 
 __all__ = ["LevelSetParams", "LevelSetResult", "estimate_vessel_statistics", "estimate_background",
-           "thin_vessel_ridges", "segment_levelset", "zero_level_surface", "levelset_step_numpy", "edge_map"]
+           "thin_vessel_ridges", "segment_levelset", "seeded_components", "zero_level_surface", "levelset_step_numpy", "edge_map"]
 
 
 @dataclass(frozen=True)
@@ -620,7 +620,8 @@ def _time_step(p: LevelSetParams, h_min: float) -> float:
 
 def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = LevelSetParams(), *,
                      init_mask: np.ndarray | None = None, statistics_mask: np.ndarray | None = None,
-                     noise_region: np.ndarray | None = None, progress=None) -> LevelSetResult:
+                     noise_region: np.ndarray | None = None, seeds_zyx=None, seed_reach_mm: float | None = None,
+                     seed_names=None, progress=None) -> LevelSetResult:
     """Segment vessels by the level set of §2.1.2.
 
     Parameters
@@ -640,6 +641,14 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         Voxels whose noise differs from the rest's: the ones the enhancement changed (it
         diffuses only near vessel-bright voxels). The thin-vessel completion estimates the
         background noise in each part separately. Default: one part.
+    seeds_zyx : (k, 3) float, array index units (z, y, x), optional
+        Seed points: the contour starts from the initial regions that hold a seed (or lie
+        within ``seed_reach_mm`` of one), and only the segmented components that hold one are
+        kept (:func:`seeded_components`). Default: everything.
+    seed_reach_mm : float, optional
+        How far from a seed its vessel may be (mm); default ``max(5 mm, 3 voxels)``.
+    seed_names : list of str, optional
+        How errors name the seeds (default: their array indices).
     progress : callable(n_done, n_total), optional
         Called after each batch of steps.
 
@@ -670,6 +679,11 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
             init_mask &= img <= np.float32(stat_info["upper_cut"])
     else:
         init_mask = np.asarray(init_mask, dtype=bool)
+    seed_info = {}
+    if seeds_zyx is not None and len(seeds_zyx):
+        reach = float(seed_reach_mm) if seed_reach_mm is not None else max(5.0, 3.0 * float(h.max()))
+        init_mask, seed_info = seeded_components(init_mask, seeds_zyx, h, reach_mm=reach, what="initial region",
+                                                  names=seed_names)
     n_init = int(np.count_nonzero(init_mask))
     if n_init == 0:
         raise VolumeError(f"no voxel reaches the level-set initial threshold {thr:g} "
@@ -794,6 +808,14 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         upper = m + sd * math.sqrt(math.log(1.0 / params.balloon_tau))  # eq. (1) is negative above it
         thin = _add_thin_vessels(phi, img, h, thr, upper, float(params.thin_vessel_sd),
                                  int(params.thin_vessel_min_voxels), statistics_mask, noise_region, t_below)
+    if seed_info:
+        keep, kept = seeded_components(phi < 0, seeds_zyx, h, reach_mm=reach, what="segmentation", names=seed_names)
+        dropped = (phi < 0) & ~keep
+        phi[dropped] = np.float32(clamp)
+        seed_info.update({"dropped_voxels": int(np.count_nonzero(dropped)),
+                          "segmentation_components": kept["of_components"],
+                          "kept_components": len(kept["components"])})
+        del keep, dropped
     if progress is not None:
         progress(n_iter, n_iter)
     report = {
@@ -802,9 +824,71 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         "init_voxels": n_init, "side_changes_per_window": history, "inside_voxels": int(np.count_nonzero(phi < 0)),
         "active_blocks_final": int(state["n"]), "block_steps": int(state["work"]), "device": device,
         "seconds_prepare": round(t_prep, 3), "seconds_total": round(time.perf_counter() - t0, 3),
-        "statistics_notes": notes, **thin,
+        "statistics_notes": notes, **thin, **({"seeds": seed_info} if seed_info else {}),
     }
     return LevelSetResult(phi, m, sd, thr, it, converged, report)
+
+
+def seeded_components(mask: np.ndarray, seeds_zyx, spacing_zyx, *, reach_mm: float, what: str = "segmentation",
+                      names=None):
+    """The 26-connected components of ``mask`` that hold a seed, or lie within ``reach_mm`` of one.
+
+    Parameters
+    ----------
+    mask : (nz, ny, nx) bool
+    seeds_zyx : (k, 3) float, array index units (z, y, x)
+    spacing_zyx : (3,) float, mm
+    reach_mm : float
+        A seed off its vessel (a click beside the lumen) takes the component nearest to it
+        within this distance.
+    what : str
+        Named in the error.
+    names : list of str, optional
+        The seeds as the errors name them (default: their array indices).
+
+    Returns
+    -------
+    keep : (nz, ny, nx) bool
+    info : dict
+        ``components`` (labels kept) and per seed its distance to the component (mm).
+
+    Raises
+    ------
+    InputError
+        A seed with no voxel of ``mask`` within ``reach_mm``.
+    """
+    from scipy import ndimage as ndi
+
+    from .errors import InputError
+
+    mask = np.asarray(mask, bool)
+    h = np.asarray(spacing_zyx, float).reshape(3)
+    seeds = np.asarray(seeds_zyx, float).reshape(-1, 3)
+    lab, n = ndi.label(mask, structure=np.ones((3, 3, 3), bool))
+    r = np.ceil(reach_mm / h).astype(int)
+    keep_labels, dists = set(), []
+    for k, s in enumerate(seeds):
+        name = names[k] if names is not None else f"seed at index (z, y, x) {np.round(s, 1).tolist()}"
+        c = np.rint(s).astype(int)
+        lo = np.maximum(c - r, 0)
+        hi = np.minimum(c + r + 1, mask.shape)
+        if np.any(hi <= lo):
+            raise InputError(f"{name}: outside the volume")
+        sub = lab[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        idx = np.argwhere(sub > 0)
+        if not len(idx):
+            raise InputError(f"{name}: no voxel of the {what} within "
+                             f"{reach_mm:g} mm (place the seed inside a vessel)")
+        d = np.linalg.norm((idx + lo - s) * h, axis=1)
+        j = int(np.argmin(d))
+        if d[j] > reach_mm:
+            raise InputError(f"{name}: the nearest voxel of the {what} is "
+                             f"{d[j]:.3g} mm away (more than {reach_mm:g} mm; place the seed inside a vessel)")
+        keep_labels.add(int(sub[tuple(idx[j])]))
+        dists.append(round(float(d[j]), 3))
+    sel = np.zeros(n + 1, bool)
+    sel[list(keep_labels)] = True
+    return sel[lab], {"components": sorted(keep_labels), "of_components": int(n), "seed_distance_mm": dists}
 
 
 def _add_thin_vessels(phi: np.ndarray, img: np.ndarray, h, threshold: float, upper: float, k: float,

@@ -73,6 +73,12 @@ class ReconstructParams:
     device : str
         Warp device of the parallel stages (``"auto"``, ``"cpu"``, ``"cuda[:N]"``); the
         thinning runs where ``skeleton.device`` says (the CPU by default).
+    seeds_mm : tuple of (3,) float
+        Seed points (mm, LPS, the output frame): only the vessels connected to a seed are kept,
+        and the level set starts from theirs; empty (default) keeps everything.
+    units : str
+        Length unit of the volume's header (``um``, ``mm``, ``cm``, ``m``; default ``mm``): the
+        volume is converted to millimetres first, and every output is in mm.
     """
 
     clean: CleanParams = field(default_factory=CleanParams)
@@ -86,9 +92,12 @@ class ReconstructParams:
     mesh_levels: int | None = 2
     mesh: dict = field(default_factory=dict)
     device: str = "auto"
+    seeds_mm: tuple = ()
+    units: str = "mm"
 
     def __post_init__(self):
         from .mesh import MeshParams
+        from .units import to_mm_factor
 
         def number(v):
             return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
@@ -98,6 +107,24 @@ class ReconstructParams:
             if len(r) != 3 or not all(number(v) and np.isfinite(v) for v in r):
                 raise InputError(f"root_mm={self.root_mm!r}: expected three finite coordinates (mm)")
             object.__setattr__(self, "root_mm", tuple(float(v) for v in r))
+        seeds = self.seeds_mm
+        if isinstance(seeds, np.ndarray):
+            seeds = seeds.tolist()
+        if not isinstance(seeds, (list, tuple)):
+            raise InputError(f"seeds_mm={self.seeds_mm!r}: expected a list of points [x, y, z] (mm)")
+        if len(seeds) == 3 and all(number(v) for v in seeds):
+            seeds = [seeds]  # one point given bare
+        out = []
+        for s in seeds:
+            s = tuple(s) if isinstance(s, (list, tuple, np.ndarray)) else ()
+            if len(s) != 3 or not all(number(v) and np.isfinite(v) for v in s):
+                raise InputError(f"seeds_mm={self.seeds_mm!r}: expected points of three finite coordinates (mm)")
+            out.append(tuple(float(v) for v in s))
+        object.__setattr__(self, "seeds_mm", tuple(out))
+        if not isinstance(self.units, str):
+            raise InputError(f"units={self.units!r}: expected one of um, mm, cm, m")
+        to_mm_factor(self.units)
+        object.__setattr__(self, "units", self.units.strip().lower())
         rev = tuple(self.reverse) if isinstance(self.reverse, (list, tuple, np.ndarray)) else None
         if rev is None or not all(isinstance(b, (int, np.integer)) and not isinstance(b, (bool, np.bool_))
                                   for b in rev):
@@ -143,12 +170,12 @@ class ReconstructParams:
                 kw[name] = dc(**check_param_types(dc, sub, name))
             except TypeError as e:
                 raise InputError(f"[{name}]: {e}") from None
-        for key in ("root_mm", "reverse", "mesh_levels", "mesh", "device"):
+        for key in ("root_mm", "reverse", "mesh_levels", "mesh", "device", "seeds_mm", "units"):
             if key in d:
                 kw[key] = d.pop(key)
         if d:
             raise InputError(f"unknown parameter section(s) {sorted(d)}; expected some of "
-                             f"{sorted(cls._SECTIONS) + ['root_mm', 'reverse', 'mesh_levels', 'mesh', 'device']}")
+                             f"{sorted(cls._SECTIONS) + ['root_mm', 'reverse', 'mesh_levels', 'mesh', 'device', 'seeds_mm', 'units']}")
         return cls(**kw)
 
     @classmethod
@@ -194,6 +221,7 @@ class ReconstructParams:
         d = asdict(self)
         d["root_mm"] = list(self.root_mm) if self.root_mm is not None else None
         d["reverse"] = list(self.reverse)
+        d["seeds_mm"] = [list(s) for s in self.seeds_mm]
         return d
 
 
@@ -363,8 +391,11 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
     t_all = time.perf_counter()
     validate_volume(volume)
     p = params
+    volume = volume.in_mm(p.units)
     if p.root_mm is not None:
         _check_root_in_volume(volume, p.root_mm)
+    for s in p.seeds_mm:
+        _check_root_in_volume(volume, s, what="seed", margin_mm=float(volume.spacing.max()))
     _init_warp_quietly()
     h = volume.spacing_zyx
     image = np.asarray(volume.array, dtype=np.float32)
@@ -388,7 +419,9 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
         if p.levelset.thin_vessel_sd and info.get("roi_fraction", 1.0) < 1.0:
             diffused = image != raw  # its noise is lower than the data's (see segment_levelset)
         del raw
+    seeds_zyx = volume.physical_to_zyx(np.asarray(p.seeds_mm, float).reshape(-1, 3)) if p.seeds_mm else None
     ls = st.run("levelset", segment_levelset, image, h, p.levelset, statistics_mask=keep, noise_region=diffused,
+                seeds_zyx=seeds_zyx, seed_names=[f"seed={','.join(f'{v:g}' for v in s)} (mm, LPS)" for s in p.seeds_mm],
                 progress=None)
     del keep, diffused
     stage_info["levelset"] = ls.report
@@ -490,7 +523,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
 ROOT_MARGIN_MM = 20.0  # a root may lie this far outside the scanned box (an inlet at its border)
 
 
-def _check_root_in_volume(volume: Volume, root) -> None:
+def _check_root_in_volume(volume: Volume, root, *, what: str = "root", margin_mm: float = ROOT_MARGIN_MM) -> None:
     """Refuse, before any work, a root point (ITK/LPS mm) farther than ``ROOT_MARGIN_MM`` outside
     the volume's box, saying when ``(-x, -y, z)`` (the point read as RAS) is inside it. The
     orientation stage checks the distance to the centerlines (``recon.orientation``)."""
@@ -503,14 +536,14 @@ def _check_root_in_volume(volume: Volume, root) -> None:
         return float(np.linalg.norm(over))
 
     d = outside(root)
-    if d <= ROOT_MARGIN_MM:
+    if d <= margin_mm:
         return
     pt = ",".join(f"{v:g}" for v in root)
-    msg = (f"root={pt}: the point is {d:.4g} mm outside the scanned volume (coordinates are ITK/LPS mm, "
+    msg = (f"{what}={pt}: the point is {d:.4g} mm outside the scanned volume (coordinates are ITK/LPS mm, "
            f"as the volume's header places its voxels)")
     q = np.asarray(root, float) * np.array([-1.0, -1.0, 1.0])
-    if outside(q) <= ROOT_MARGIN_MM:
-        msg += f"; it looks like RAS coordinates (3D Slicer): in LPS, --root={','.join(f'{v:g}' for v in q)}"
+    if outside(q) <= margin_mm:
+        msg += f"; it looks like RAS coordinates (3D Slicer): in LPS, --{what}={','.join(f'{v:g}' for v in q)}"
     raise InputError(msg)
 
 

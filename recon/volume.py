@@ -174,6 +174,19 @@ class Volume:
             raise VolumeError(f"{self.source}: new array shape {array.shape} differs from {self.array.shape}")
         return Volume(array, self.spacing, self.origin, self.direction, source or self.source, self.metadata)
 
+    def in_mm(self, units: str = "mm") -> "Volume":
+        """The same volume with a header written in ``units`` (``um``, ``mm``, ``cm``, ``m``)
+        converted to millimetres: spacing and origin scaled, the array shared (not copied).
+        ``metadata["header_units"]`` records a conversion. All Vascular Model Repository and
+        SimVascular data is in cm."""
+        from .units import to_mm_factor
+
+        f = to_mm_factor(units)
+        if f == 1.0:
+            return self
+        meta = {**(self.metadata or {}), "header_units": str(units).strip().lower()}
+        return Volume(self.array, self.spacing * f, self.origin * f, self.direction, self.source, meta)
+
     # ------------------------------------------------------------------ SimpleITK
     def to_sitk(self):
         """The volume as a ``SimpleITK.Image`` (copies the array)."""
@@ -239,7 +252,7 @@ _SITK_FILE_EXT = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".dcm", "
                   ".tif", ".tiff")
 
 
-def read_volume(path, *, validate: bool = True) -> Volume:
+def read_volume(path, *, units: str = "mm", validate: bool = True) -> Volume:
     """Read a volume from a file or a DICOM series folder.
 
     Parameters
@@ -249,6 +262,9 @@ def read_volume(path, *, validate: bool = True) -> Volume:
         (of several series, the one with the most slices; the series read and those
         skipped are recorded in ``metadata["dicom"]`` and, when some are skipped, in
         ``source``; a tie for the most slices is refused).
+    units : str
+        Length unit of the file's header (``um``, ``mm``, ``cm``, ``m``; default ``mm``): the
+        volume returned is in millimetres (:meth:`Volume.in_mm`).
     validate : bool
         Run :func:`validate_volume` (default).
 
@@ -256,6 +272,9 @@ def read_volume(path, *, validate: bool = True) -> Volume:
     -------
     Volume
     """
+    from .units import to_mm_factor
+
+    to_mm_factor(units)  # an unknown unit is refused before the file is read
     path = Path(path)
     if not path.exists():
         raise VolumeError(f"{path}: no such file or folder")
@@ -265,6 +284,7 @@ def read_volume(path, *, validate: bool = True) -> Volume:
         vol = _read_npz(path)
     else:
         vol = _read_sitk_file(path)
+    vol = vol.in_mm(units)
     return validate_volume(vol) if validate else vol
 
 

@@ -24,6 +24,12 @@ def add_arguments(p):
     p.add_argument("--no-mesh", action="store_true", help="stop after the graph (no smooth surface)")
     p.add_argument("--root", metavar="X,Y,Z",
                    help="physical point (mm, ITK/LPS) near the flow's root; default: the free end of largest radius")
+    p.add_argument("--seed", metavar="X,Y,Z", action="append", default=None,
+                   help="physical point (mm, ITK/LPS, the output frame) inside a vessel to keep; repeatable: only "
+                        "the vessels connected to a seed are kept (the level set starts from theirs)")
+    p.add_argument("--units", choices=("um", "mm", "cm", "m"), default=None,
+                   help="length unit of the volume's header (default mm; Vascular Model Repository and SimVascular "
+                        "data: cm); every output is in mm")
     p.add_argument("--reverse", metavar="IDS", help="comma-separated branch ids to reverse after orientation")
     p.add_argument("--device", default=None, help="Warp device: auto (default), cpu, cuda, cuda:N")
     p.add_argument("--no-picture", action="store_true", help="skip the PNG picture of the surface")
@@ -104,6 +110,10 @@ def run(args) -> int:
         changes["mesh_levels"] = None
     if args.root:
         changes["root_mm"] = _floats(args.root, "--root", 3)
+    if args.seed:
+        changes["seeds_mm"] = tuple(_floats(t, "--seed", 3) for t in args.seed)
+    if args.units:
+        changes["units"] = args.units
     if args.reverse:
         changes["reverse"] = _ints(args.reverse, "--reverse")
     if args.device:
@@ -122,7 +132,7 @@ def run(args) -> int:
     with staged_output_dir(out, force=args.force) as tmp:
         volume = read_volume(args.volume)
         if args.length_scale and scale is None:
-            params = params.scaled_lengths(float(min(volume.spacing)) / PAPER_VOXEL_MM)
+            params = params.scaled_lengths(float(min(volume.in_mm(params.units).spacing)) / PAPER_VOXEL_MM)
         try:
             result = reconstruct(volume, params, progress=_Bars())
         except MeshStageError as e:  # keep the work: the --no-mesh outputs, the report saying why

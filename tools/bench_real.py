@@ -1,0 +1,206 @@
+"""Reconstruction on real anatomy: expert label maps scanned with their own header, real scans.
+
+    python tools/bench_real.py ../shared/data/real --out bench_real_out [--cases topcow,vmr] [--json FILE]
+    python tools/bench_real.py path/to/cow_labels_mr_007.nii.gz --modality mra
+
+A folder is searched for the cases it knows (``DIR`` or ``DIR/real``):
+
+* ``topcow/cow_labels_*.nii.gz``: TopCoW circle-of-Willis labels, scanned as TOF-MRA;
+* ``parse/*_label.nii.gz``: PARSE pulmonary-artery labels, scanned as CTA on lung
+  (reconstructed without the mesh stage: the surface scored is S0);
+* ``vmr-*/``: a Vascular Model Repository case (``image.mha`` in cm, ``segmentation.mha``,
+  ``centerlines.vtp``), reconstructed from the real image with ``units=cm`` and a seed on
+  the largest VMTK vessel, scored against the segmentation and the centerlines;
+* ``topcow/mra_crop.mha``: a real TOF-MRA without a label (cycles, components, picture).
+
+A label map given directly is scanned with ``--modality``. Each case prints one row (the
+table of docs/real_data.md) and writes ``OUT/<case>.png`` (lit, VTK offscreen) and
+``OUT/<case>.json``. The peer measured in the same run is a plain threshold of the same
+scan halfway between tissue and vessel: its Betti numbers beside ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _cases(target: Path, modality: str | None):
+    """(name, kind, paths) of every case under ``target``."""
+    if target.is_file():
+        kind = "label"
+        return [(target.name.split(".")[0], kind, {"label": target, "modality": modality or "mra"})]
+    base = target / "real" if (target / "real").is_dir() else target
+    out = []
+    for f in sorted((base / "topcow").glob("cow_labels_*.nii*")):
+        out.append((f"topcow-{f.name.split('.')[0].replace('cow_labels_', '')}", "label",
+                    {"label": f, "modality": "mra"}))
+    for f in sorted((base / "parse").glob("*_label.nii*")):
+        out.append((f"parse-{f.name.split('_')[0]}", "label", {"label": f, "modality": "cta-lung", "mesh": False}))
+    for d in sorted(base.glob("vmr-*")):
+        if (d / "image.mha").is_file():
+            out.append((d.name, "vmr", {"dir": d}))
+    for f in sorted((base / "topcow").glob("mra_crop.mha")):
+        out.append(("topcow-mra-crop", "image", {"image": f}))
+    return out
+
+
+def _surface_layers(result, truth_vf=None):
+    if result.surface is not None:
+        lv = result.surface.levels[-1]
+        f, _ = lv.triangulate()
+        v = lv.vertices
+    else:
+        v, f = result.isosurface_vertices, result.isosurface_faces
+    layers = [{"vertices": v, "faces": f, "color": (0.85, 0.25, 0.22), "opacity": 1.0}]
+    if truth_vf is not None:
+        layers.append({"vertices": truth_vf[0], "faces": truth_vf[1], "color": (0.3, 0.45, 0.85), "opacity": 0.3})
+    return layers
+
+
+def _params(mesh: bool, levels: int):
+    from recon.reconstruct import ReconstructParams
+
+    return ReconstructParams(mesh_levels=levels if mesh else None)
+
+
+def run_case(name, kind, spec, out: Path, *, levels: int, seed: int = 0) -> dict:
+    from recon import label_eval as LE
+    from recon.graph_io import read_graph
+    from recon.reconstruct import MeshStageError, reconstruct
+    from recon.render_vtk import render_surfaces_png
+    from recon.volume import read_volume
+
+    row = {"case": name, "kind": kind}
+    if kind == "label":
+        label = read_volume(spec["label"])
+        model = LE.SCAN_MODELS[spec["modality"]]
+        scan = LE.simulate_scan(label, model=model, seed=seed)
+        p = _params(spec.get("mesh", True), levels)
+        t0 = time.perf_counter()
+        try:
+            res = reconstruct(scan, p)
+        except MeshStageError as e:
+            res = e.result
+            row["mesh_error"] = str(e)
+        row["wall_seconds"] = round(time.perf_counter() - t0, 2)
+        row.update(LE.score_against_mask(res, label))
+        row["modality"] = spec["modality"]
+        row["threshold_peer"] = LE.threshold_baseline(scan, model=model)
+        truth_vf = LE.mask_surface(label)
+    elif kind == "vmr":
+        d = spec["dir"]
+        image = read_volume(d / "image.mha", units="cm")
+        seg = read_volume(d / "segmentation.mha", units="cm")
+        ref = read_graph(d / "centerlines.vtp", units="cm")
+        # the seed: the middle of the VMTK branch of largest median radius (the aorta)
+        b = max(ref.branches.values(), key=lambda b: float(np.median(b.radii)))
+        seed_pt = tuple(float(v) for v in b.points[len(b.points) // 2])
+        p = replace(_params(True, levels), seeds_mm=(seed_pt,))
+        t0 = time.perf_counter()
+        try:
+            res = reconstruct(image, p)
+        except MeshStageError as e:
+            res = e.result
+            row["mesh_error"] = str(e)
+        row["wall_seconds"] = round(time.perf_counter() - t0, 2)
+        row["seed_mm"] = [round(v, 2) for v in seed_pt]
+        row.update(LE.score_against_mask(res, seg))
+        row["vmtk_centerlines"] = LE.score_centerlines(res.graph, ref, mask_volume=seg)
+        row["reference_graph"] = ref.summary()
+        truth_vf = LE.mask_surface(seg)
+    else:
+        image = read_volume(spec["image"])
+        t0 = time.perf_counter()
+        try:
+            res = reconstruct(image, _params(True, levels))
+        except MeshStageError as e:
+            res = e.result
+            row["mesh_error"] = str(e)
+        row["wall_seconds"] = round(time.perf_counter() - t0, 2)
+        row.update({"graph": res.graph.summary(), "cycles": res.graph.cycle_count(),
+                    "components": res.report["graph"]["components"],
+                    "segmentation": LE.mask_topology(res.phi < 0),
+                    "seconds": res.report["seconds_total"], "peak_rss_mb": res.report["peak_rss_mb"]})
+        truth_vf = None
+    row["warnings"] = res.report.get("warnings", [])
+    row["stage_seconds"] = {k: v.get("seconds") for k, v in res.report["stages"].items()}
+    png = out / f"{name}.png"
+    title = f"{name}: ours (red)" + (", truth (blue, translucent)" if truth_vf is not None else "")
+    render_surfaces_png(_surface_layers(res, truth_vf), png, title=title)
+    row["picture"] = png.name
+    (out / f"{name}.json").write_text(json.dumps(row, indent=1, default=float))
+    return row
+
+
+def _fmt(row) -> str:
+    def g(d, *ks):
+        for k in ks:
+            if not isinstance(d, dict) or k not in d:
+                return None
+            d = d[k]
+        return d
+
+    def f(v, nd=2):
+        return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+    rec = g(row, "recall", "r>=0.5", "recall") if "topcow" in row["case"] else g(row, "recall", "r>=1", "recall")
+    return (f"| {row['case']} | {f(row.get('cycles'))} / {f(row.get('truth_b1'))} | "
+            f"{f(g(row, 'segmentation', 'b1'))} | {f(g(row, 'threshold_peer', 'b1'))} | "
+            f"{f(row.get('components'))} / {f(row.get('truth_components'))} | {f(rec, 3)} | "
+            f"{f(row.get('precision_dilated_1voxel'), 3)} | {f(g(row, 'centerline_error_mm', 'mean'), 3)} | "
+            f"{f(g(row, 'surface_rms_mm', 'ours_to_truth'), 3)} / {f(g(row, 'surface_rms_mm', 'truth_to_ours'), 3)} | "
+            f"{f(row.get('seconds'), 1)} | {f(row.get('peak_rss_mb'), 0)} |")
+
+
+HEADER = ("| case | cycles ours / truth b1 | our mask b1 | threshold b1 | components ours / truth | recall | "
+          "precision | centreline err mm | surface RMS mm ours->truth / truth->ours | s | peak MB |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("target", help="a folder of cases (../shared/data or ../shared/data/real) or one label map")
+    ap.add_argument("--out", default="bench_real_out", help="folder of the pictures and per-case JSON")
+    ap.add_argument("--cases", default=None, help="comma-separated name prefixes to run (default all)")
+    ap.add_argument("--modality", default=None, help="for a single label map: mra, cta, cta-lung")
+    ap.add_argument("--levels", type=int, default=1, help="Catmull-Clark levels of the mesh (default 1)")
+    ap.add_argument("--json", default=None, help="write every row to this file")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cases = _cases(Path(args.target), args.modality)
+    if args.cases:
+        pre = [c.strip() for c in args.cases.split(",") if c.strip()]
+        cases = [c for c in cases if any(c[0].startswith(p) for p in pre)]
+    if not cases:
+        print(f"bench_real: no case found under {args.target}", file=sys.stderr)
+        return 2
+    rows = []
+    print(HEADER)
+    for name, kind, spec in cases:
+        row = run_case(name, kind, spec, out, levels=args.levels)
+        rows.append(row)
+        print(_fmt(row), flush=True)
+        if "vmtk_centerlines" in row:
+            v = row["vmtk_centerlines"]
+            print(f"|   {name} vs VMTK: {100 * v['reference_within_tol']:.1f} % of VMTK's centreline within 1 mm of "
+                  f"ours; {100 * v['ours_inside_mask']:.1f} % of ours inside the segmentation |", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
