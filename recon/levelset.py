@@ -92,6 +92,16 @@ class LevelSetParams:
     thin_vessel_min_voxels : int
         Ridge components (26-connected) of fewer voxels are dropped (noise passes the
         ridge test at isolated voxels; a vessel is a chain).
+    keep_topology : bool
+        The contour may not split a component of its initial region nor open one of its
+        loops: after the evolution, the initial voxels it left are put back and taken out
+        again one at a time, most outside first, only where that changes no topology
+        (simple points, as the thinning's test), so what stays is the one-voxel bridges
+        that hold the initial topology (Han, Xu & Prince's topology-preserving level set,
+        applied to the removals only: a front may still merge regions). A thin vessel whose
+        blurred intensity sits near the threshold (a communicating artery, a vessel along
+        the scan's border) is otherwise cut by the evolution, and a loop of the anatomy
+        that a plain threshold keeps is lost. Components that vanish entirely still go.
     device : str
         ``"auto"``, ``"cpu"`` or ``"cuda[:N]"`` (Warp device).
     """
@@ -113,6 +123,7 @@ class LevelSetParams:
     freeze_voxels: float = 0.05
     thin_vessel_sd: float | None = 6.0
     thin_vessel_min_voxels: int = 5
+    keep_topology: bool = True
     device: str = "auto"
 
     def __post_init__(self):
@@ -803,6 +814,9 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
                 converged = True
                 break
         phi = w_phi.numpy()
+    topo = {}
+    if params.keep_topology:
+        topo = _keep_initial_topology(phi, init_mask, h_min)
     thin = {}
     if params.thin_vessel_sd:
         upper = m + sd * math.sqrt(math.log(1.0 / params.balloon_tau))  # eq. (1) is negative above it
@@ -824,9 +838,206 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         "init_voxels": n_init, "side_changes_per_window": history, "inside_voxels": int(np.count_nonzero(phi < 0)),
         "active_blocks_final": int(state["n"]), "block_steps": int(state["work"]), "device": device,
         "seconds_prepare": round(t_prep, 3), "seconds_total": round(time.perf_counter() - t0, 3),
-        "statistics_notes": notes, **thin, **({"seeds": seed_info} if seed_info else {}),
+        "statistics_notes": notes, **topo, **thin, **({"seeds": seed_info} if seed_info else {}),
     }
     return LevelSetResult(phi, m, sd, thr, it, converged, report)
+
+
+def _simple_tables():
+    from .skeleton import simple_point_tables
+
+    adj26, adj6, n18, face6 = simple_point_tables()
+    return [int(v) for v in adj26], [int(v) for v in adj6], n18, face6
+
+
+def _flood(start: int, allowed: int, adj) -> int:
+    """Bits of ``allowed`` reachable from bit set ``start`` through ``adj``."""
+    reached = start
+    frontier = start
+    while frontier:
+        grow = 0
+        f = frontier
+        while f:
+            b = f & -f
+            grow |= adj[b.bit_length() - 1]
+            f ^= b
+        grow &= allowed & ~reached
+        reached |= grow
+        frontier = grow
+    return reached
+
+
+def _is_simple(cube_bits: int, tables) -> bool:
+    """Simple-point test of the centre of a 3x3x3 cube given as 27 bits (bit 13 the centre):
+    one 26-component of object among the 26 neighbours, one 6-component of background in N18
+    that touches a face neighbour (Malandain & Bertrand's topological numbers)."""
+    adj26, adj6, n18, face6 = tables
+    obj = cube_bits & ~(1 << 13) & ((1 << 27) - 1)
+    if not obj:
+        return False
+    low = obj & -obj
+    if _flood(low, obj, adj26) != obj:
+        return False
+    bg = ~cube_bits & n18
+    faces = bg & face6
+    if not faces:
+        return False
+    low = faces & -faces
+    comp = _flood(low, bg, adj6)
+    return (faces & ~comp) == 0
+
+
+def _cell_masks():
+    """Bit masks (27-bit cube, bit ``9 (dz+1) + 3 (dy+1) + (dx+1)``) of the neighbours that share
+    each vertex (7 voxels), edge (3) and face (1) of the centre voxel's closed cube."""
+    def bit(dz, dy, dx):
+        return 1 << ((dz + 1) * 9 + (dy + 1) * 3 + (dx + 1))
+
+    offs = [(dz, dy, dx) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dz, dy, dx) != (0, 0, 0)]
+    verts, edges, faces = [], [], []
+    for cz in (-1, 1):
+        for cy in (-1, 1):
+            for cx in (-1, 1):   # a corner: the neighbours whose offsets lie between 0 and it
+                verts.append(sum(bit(*o) for o in offs if all(v in (0, c) for v, c in zip(o, (cz, cy, cx)))))
+    for axis in range(3):        # an edge along `axis`: offsets 0 on that axis, a corner on the others
+        others = [a for a in range(3) if a != axis]
+        for c0 in (-1, 1):
+            for c1 in (-1, 1):
+                m = 0
+                for o in offs:
+                    if o[axis] == 0 and o[others[0]] in (0, c0) and o[others[1]] in (0, c1):
+                        m |= bit(*o)
+                edges.append(m)
+    for o in offs:
+        if sum(abs(v) for v in o) == 1:
+            faces.append(bit(*o))
+    return verts, edges, faces
+
+
+def _euler_gain(cube_bits: int, cells) -> int:
+    """Change of the Euler characteristic (26-connected object of closed unit cubes) when the
+    centre voxel joins the object: ``1 - chi(its cube's boundary shared with the object)``."""
+    verts, edges, faces = cells
+    shared = (sum(1 for m in verts if cube_bits & m) - sum(1 for m in edges if cube_bits & m)
+              + sum(1 for m in faces if cube_bits & m))
+    return 1 - shared
+
+
+def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float) -> dict:
+    """Give ``phi`` (in place) back the loops and components of the initial region that the
+    evolution broke, and take out the loops it closed.
+
+    Removals: the initial voxels now outside (in components that still hold an inside voxel)
+    are added back and removed again one at a time in decreasing ``phi`` (farthest outside
+    first), each only when simple in the current object; a removal re-queues its neighbours.
+    The ones left are bridges of the initial topology: ``phi = -h_min / 2`` there and at most
+    ``+h_min / 2`` at their outside neighbours (a tube one voxel wide).
+
+    Additions: the voxels the evolution added to the initial region are added again, in
+    increasing ``phi`` (deepest first, so the growth runs outward from the front), each only
+    when it closes no loop (the first Betti number, from the local change of the Euler
+    characteristic and the global components it joins, does not grow); merging components
+    is allowed. A refused voxel gets ``phi = +h_min / 2``; its neighbours are re-queued.
+    """
+    import heapq
+
+    from scipy import ndimage as ndi
+
+    t0 = time.perf_counter()
+    inside = phi < 0
+    lost = init_mask & ~inside
+    gained = inside & ~init_mask
+    if not inside.any() or not (lost.any() or gained.any()):
+        return {}
+    st = np.ones((3, 3, 3), bool)
+    if lost.any():
+        lab, n = ndi.label(init_mask, structure=st)
+        alive = np.zeros(n + 1, bool)
+        alive[np.unique(lab[inside])] = True
+        alive[0] = False
+        lost &= alive[lab]
+        del lab
+    box = _bbox_of(lost | gained, inside.shape, pad=2)
+    obj = np.pad(inside[box] | lost[box], 1)
+    ph = np.pad(phi[box], 1)
+    tables = _simple_tables()
+    weights = (1 << np.arange(27, dtype=np.int64)).reshape(3, 3, 3)
+    # ---- removals: what holds the initial topology stays
+    cand = np.pad(lost[box], 1)
+    heap = [(-float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])) for v in np.argwhere(cand)]
+    heapq.heapify(heap)
+    while heap:
+        _, z, y, x = heapq.heappop(heap)
+        if not cand[z, y, x]:
+            continue
+        if not _is_simple(int(weights[obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]].sum()), tables):
+            continue
+        obj[z, y, x] = False
+        cand[z, y, x] = False
+        for v in np.argwhere(cand[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]) + (z - 1, y - 1, x - 1):
+            heapq.heappush(heap, (-float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])))
+    keep = cand[1:-1, 1:-1, 1:-1].copy()
+    # ---- additions: no new loop
+    add = np.pad(gained[box], 1)
+    obj &= ~add
+    lab, n = ndi.label(obj, structure=st)
+    parent = list(range(n + 1))
+
+    def root(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    cells = _cell_masks()
+    heap = [(float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])) for v in np.argwhere(add)]
+    heapq.heapify(heap)
+    refused = np.zeros_like(add)
+    n_new = n
+    while heap:
+        _, z, y, x = heapq.heappop(heap)
+        if not add[z, y, x] or obj[z, y, x]:
+            continue
+        nb = lab[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]
+        roots = {root(int(v)) for v in nb[nb > 0]}
+        if not roots:
+            continue          # not touching the object yet: a neighbour's addition re-queues it
+        cube = int(weights[obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]].sum())
+        d_b1 = (1 - len(roots)) - _euler_gain(cube, cells)
+        if d_b1 > 0:
+            refused[z, y, x] = True
+            continue
+        obj[z, y, x] = True
+        refused[z, y, x] = False
+        roots = sorted(roots)
+        for r in roots[1:]:
+            parent[r] = roots[0]
+        lab[z, y, x] = roots[0]
+        for v in np.argwhere(add[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2] & ~obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]) \
+                + (z - 1, y - 1, x - 1):
+            heapq.heappush(heap, (float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])))
+    del n_new
+    out = add[1:-1, 1:-1, 1:-1] & ~obj[1:-1, 1:-1, 1:-1]
+    half = np.float32(0.5 * h_min)
+    sub = phi[box]
+    n_keep = int(np.count_nonzero(keep))
+    if n_keep:
+        ring = ndi.binary_dilation(keep, structure=st) & (sub >= 0) & ~keep
+        sub[ring] = np.minimum(sub[ring], half)
+        sub[keep] = -half
+    n_out = int(np.count_nonzero(out))
+    if n_out:
+        sub[out] = np.maximum(sub[out], half)
+    return {"topology_lost_voxels": int(np.count_nonzero(lost)), "topology_bridge_voxels": n_keep,
+            "topology_gained_voxels": int(np.count_nonzero(gained)), "topology_refused_voxels": n_out,
+            "topology_seconds": round(time.perf_counter() - t0, 3)}
+
+
+def _bbox_of(mask: np.ndarray, shape, pad: int):
+    idx = np.argwhere(mask)
+    lo = np.maximum(idx.min(axis=0) - pad, 0)
+    hi = np.minimum(idx.max(axis=0) + pad + 1, shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
 
 
 def seeded_components(mask: np.ndarray, seeds_zyx, spacing_zyx, *, reach_mm: float, what: str = "segmentation",
