@@ -579,9 +579,12 @@ def test_from_scene_and_from_graph_surface(tmp_path, device):
     ref = _mesh_query("y", "cpu")
     rng = np.random.default_rng(7)
     P = _near_points(ref._lumen, 500, rng, 0.5)
+    # another device (CUDA against the CPU): float32 rounding of coordinates 150 mm from the
+    # origin (ulp 1.5e-5 mm) differs between the two compilers by several ulps (1.0e-4 mm seen with Warp 1.20.1)
+    atol = ATOL_MM if device == "cpu" else 8 * np.finfo(np.float32).eps * float(np.abs(P).max())
     for g in ("capsules", "mesh"):
         a, b = q.query(P, geometry=g), ref.query(P, geometry=g)
-        np.testing.assert_allclose(a.distance, b.distance, atol=ATOL_MM)
+        np.testing.assert_allclose(a.distance, b.distance, atol=atol)
     # graph + surface tuple
     from recon.graph import VascularGraph
 

@@ -14,7 +14,7 @@ import importlib
 import pkgutil
 import sys
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "parse_args"]
 
 
 def _command_modules():
@@ -42,6 +42,49 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _is_negative_number_list(token: str) -> bool:
+    """``-12.3,4.5,6``, ``-1e-3`` or ``-2,-3``: numbers, comma-separated, the first negative."""
+    if not token.startswith("-") or token.startswith("--") or len(token) < 2:
+        return False
+    try:
+        [float(part) for part in token.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--target -12.3,4.5,6`` as ``--target=-12.3,4.5,6``.
+
+    argparse takes a token that starts with ``-`` for an option unless it is a plain negative
+    number (``-5``, ``-0.5``), so a point typed with a negative first coordinate after an option
+    that takes a value (``--target``, ``--root``, ``--seed``) was refused ("expected one
+    argument"). Every such pair is joined here; no vascsim option is spelled like a number, so
+    nothing else changes (after a flag that takes no value, argparse then names the flag).
+    """
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if (tok.startswith("--") and "=" not in tok and len(tok) > 2 and i + 1 < len(argv)
+                and _is_negative_number_list(argv[i + 1])):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        if tok == "--":                 # everything after it is positional, as argparse reads it
+            out.extend(argv[i:])
+            break
+        out.append(tok)
+        i += 1
+    return out
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """The parsed command line (``sys.argv[1:]`` when ``argv`` is None), negative points as typed."""
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    return build_parser().parse_args(_join_negative_values(argv))
+
+
 def main(argv=None) -> int:
     """Entry point; returns the process exit code (tests call ``main([...])``)."""
     import os
@@ -51,10 +94,9 @@ def main(argv=None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from recon.errors import VascsimError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse_args(argv)
     if not getattr(args, "_run", None):
-        parser.print_help(sys.stderr)
+        build_parser().print_help(sys.stderr)
         return 2
     try:
         return int(args._run(args) or 0)

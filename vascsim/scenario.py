@@ -213,7 +213,7 @@ _COPY = {
     "jnt": ("njnt", ("jnt_stiffness", "jnt_range", "jnt_axis", "jnt_pos", "jnt_margin", "jnt_solref", "jnt_solimp")),
     "geom": ("ngeom", ("geom_size", "geom_friction", "geom_solref", "geom_solimp", "geom_margin", "geom_gap",
                        "geom_pos", "geom_quat", "geom_rgba", "geom_contype", "geom_conaffinity", "geom_condim",
-                       "geom_priority", "geom_solmix")),
+                       "geom_priority", "geom_solmix")),   # geom_solmix: MuJoCo <= 4.1 only
     "actuator": ("nu", ("actuator_gainprm", "actuator_biasprm", "actuator_ctrlrange", "actuator_forcerange",
                         "actuator_gear", "actuator_dynprm", "actuator_ctrllimited", "actuator_forcelimited")),
 }
@@ -241,6 +241,8 @@ def _copy_wire_parameters(full, lean) -> bool:
         ia = np.array([a[k] for k in sorted(a)])
         ib = np.array([b[k] for k in sorted(a)])
         for f in fields:
+            if not hasattr(full, f):      # a field this MuJoCo does not have (solmix: gone in 4.2)
+                continue
             src, dst = getattr(full, f), getattr(lean, f)
             if not np.allclose(src[ia], dst[ib], rtol=1e-3, atol=1e-9):
                 return False              # not the same wire, not rounding
