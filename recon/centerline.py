@@ -55,6 +55,14 @@ class CenterlineParams:
         Resampling step; None = half the smallest voxel size.
     extend_ends : bool
         Extend free ends along their tangent to the end of the segmentation.
+    min_component_mm : float
+        After gap joining, drop whole components whose total centreline is shorter than this
+        (a free-floating piece of a thin vessel whose link to its tree the scan lost, a few
+        millimetres from it: on a PARSE pulmonary tree scanned as CTA, five 5-8 mm pieces
+        0.4-0.55 mm in radius, 3-7 mm from the tree). The longest component is always kept.
+        Off (0) by default: the paper's phantom has a separate 7 mm thin tube that looks the
+        same (5.4 mm of it found, 4.9 mm from the rest), and a real isolated vessel cannot be
+        told from a lost fragment by the graph alone.
     """
 
     min_leaf_mm: float = 5.0
@@ -64,9 +72,10 @@ class CenterlineParams:
     smooth_sd_mm: float | None = None
     sample_mm: float | None = None
     extend_ends: bool = True
+    min_component_mm: float = 0.0
 
     def __post_init__(self):
-        for name in ("min_leaf_mm", "max_gap_mm", "tangent_mm"):
+        for name in ("min_leaf_mm", "max_gap_mm", "tangent_mm", "min_component_mm"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"centerline.{name}={getattr(self, name)}: expected >= 0 (mm)")
         if not 0 <= self.max_gap_angle_deg <= 180:
@@ -344,6 +353,29 @@ def prune_leaves(g: VascularGraph, *, min_leaf_mm: float, keep: set | None = Non
                     g.nodes.pop(n, None)
                     g.attrs.get("node_kind", {}).pop(n, None)
         merge_degree_two(g, keep=keep)
+    return removed
+
+
+def drop_small_components(g: VascularGraph, *, min_mm: float) -> int:
+    """Remove (in place) the components whose total branch length is below ``min_mm``, never the
+    longest one; returns the branches removed."""
+    if not min_mm > 0:
+        return 0
+    comps = [c for c in g.components() if c[1]]
+    if len(comps) < 2:
+        return 0
+    lengths = [sum(g.branches[b].length for b in brs) for _n, brs in comps]
+    longest = int(np.argmax(lengths))
+    removed = 0
+    for k, ((nodes, brs), L) in enumerate(zip(comps, lengths)):
+        if k == longest or L >= min_mm:
+            continue
+        for b in brs:
+            del g.branches[b]
+            removed += 1
+        for n in nodes:
+            g.nodes.pop(n, None)
+            g.attrs.get("node_kind", {}).pop(n, None)
     return removed
 
 

@@ -101,7 +101,9 @@ class LevelSetParams:
         applied to the removals only: a front may still merge regions). A thin vessel whose
         blurred intensity sits near the threshold (a communicating artery, a vessel along
         the scan's border) is otherwise cut by the evolution, and a loop of the anatomy
-        that a plain threshold keeps is lost. Components that vanish entirely still go.
+        that a plain threshold keeps is lost. Components that vanish entirely still go. The
+        thin-vessel ridges joined afterwards may still close loops (a thin communicating
+        vessel does; refusing them lost the phantom's thin tubes between thick ones).
     device : str
         ``"auto"``, ``"cpu"`` or ``"cuda[:N]"`` (Warp device).
     """
@@ -980,43 +982,7 @@ def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float)
     # ---- additions: no new loop
     add = np.pad(gained[box], 1)
     obj &= ~add
-    lab, n = ndi.label(obj, structure=st)
-    parent = list(range(n + 1))
-
-    def root(a):
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    cells = _cell_masks()
-    heap = [(float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])) for v in np.argwhere(add)]
-    heapq.heapify(heap)
-    refused = np.zeros_like(add)
-    n_new = n
-    while heap:
-        _, z, y, x = heapq.heappop(heap)
-        if not add[z, y, x] or obj[z, y, x]:
-            continue
-        nb = lab[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]
-        roots = {root(int(v)) for v in nb[nb > 0]}
-        if not roots:
-            continue          # not touching the object yet: a neighbour's addition re-queues it
-        cube = int(weights[obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]].sum())
-        d_b1 = (1 - len(roots)) - _euler_gain(cube, cells)
-        if d_b1 > 0:
-            refused[z, y, x] = True
-            continue
-        obj[z, y, x] = True
-        refused[z, y, x] = False
-        roots = sorted(roots)
-        for r in roots[1:]:
-            parent[r] = roots[0]
-        lab[z, y, x] = roots[0]
-        for v in np.argwhere(add[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2] & ~obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]) \
-                + (z - 1, y - 1, x - 1):
-            heapq.heappush(heap, (float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])))
-    del n_new
+    _add_without_loops(obj, add, ph, allow_new=False)
     out = add[1:-1, 1:-1, 1:-1] & ~obj[1:-1, 1:-1, 1:-1]
     half = np.float32(0.5 * h_min)
     sub = phi[box]
@@ -1031,6 +997,53 @@ def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float)
     return {"topology_lost_voxels": int(np.count_nonzero(lost)), "topology_bridge_voxels": n_keep,
             "topology_gained_voxels": int(np.count_nonzero(gained)), "topology_refused_voxels": n_out,
             "topology_seconds": round(time.perf_counter() - t0, 3)}
+
+
+def _add_without_loops(obj: np.ndarray, add: np.ndarray, order: np.ndarray, *, allow_new: bool) -> None:
+    """Add the voxels of ``add`` to ``obj`` (in place, bool, padded by one voxel of background),
+    in increasing ``order``, each only when it closes no loop: the first Betti number's change,
+    ``(1 - components joined) - (local change of the Euler characteristic)``, is not positive.
+    A voxel touching no object voxel waits for a neighbour (re-queued when one is added), or
+    with ``allow_new`` starts a component of its own."""
+    import heapq
+
+    from scipy import ndimage as ndi
+
+    lab, n = ndi.label(obj, structure=np.ones((3, 3, 3), bool))
+    parent = list(range(n + 1))
+
+    def root(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    cells = _cell_masks()
+    weights = (1 << np.arange(27, dtype=np.int64)).reshape(3, 3, 3)
+    heap = [(float(order[tuple(v)]), int(v[0]), int(v[1]), int(v[2])) for v in np.argwhere(add & ~obj)]
+    heapq.heapify(heap)
+    while heap:
+        _, z, y, x = heapq.heappop(heap)
+        if obj[z, y, x]:
+            continue
+        nb = lab[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]
+        roots = sorted({root(int(v)) for v in nb[nb > 0]})
+        if not roots:
+            if not allow_new:
+                continue      # not touching the object yet: a neighbour's addition re-queues it
+            parent.append(len(parent))
+            roots = [len(parent) - 1]
+        else:
+            cube = int(weights[obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]].sum())
+            if (1 - len(roots)) - _euler_gain(cube, cells) > 0:
+                continue      # it would close a loop
+        obj[z, y, x] = True
+        for r in roots[1:]:
+            parent[r] = roots[0]
+        lab[z, y, x] = roots[0]
+        for v in np.argwhere(add[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2] & ~obj[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]) \
+                + (z - 1, y - 1, x - 1):
+            heapq.heappush(heap, (float(order[tuple(v)]), int(v[0]), int(v[1]), int(v[2])))
 
 
 def _bbox_of(mask: np.ndarray, shape, pad: int):

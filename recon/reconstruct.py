@@ -37,8 +37,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from .centerline import (CenterlineParams, collapse_bubbles, connect_gaps, extend_open_ends, prune_leaves,
-                         skeleton_to_graph, smooth_branches)
+from .centerline import (CenterlineParams, collapse_bubbles, connect_gaps, drop_small_components, extend_open_ends,
+                         prune_leaves, skeleton_to_graph, smooth_branches)
 from .clean import CleanParams
 from .enhance import EnhanceParams
 from .errors import InputError, MeshError, VolumeError
@@ -212,6 +212,7 @@ class ReconstructParams:
                      edge_sd_mm=self.levelset.edge_sd_mm * f)
         c = self.centerline
         c = replace(c, min_leaf_mm=c.min_leaf_mm * f, max_gap_mm=c.max_gap_mm * f, tangent_mm=c.tangent_mm * f,
+                    min_component_mm=c.min_component_mm * f,
                     smooth_sd_mm=sc(c.smooth_sd_mm), sample_mm=sc(c.sample_mm))
         r = self.radius
         r = replace(r, gradient_sd_mm=r.gradient_sd_mm * f, min_mm=r.min_mm * f, max_mm=r.max_mm * f)
@@ -451,6 +452,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
                                 tangent_mm=c.tangent_mm)
         if n_joined:
             n_pruned += prune_leaves(g, min_leaf_mm=c.min_leaf_mm)
+        n_fragments = drop_small_components(g, min_mm=c.min_component_mm)
         if not g.branches:
             raise _nothing_segmented(f"no centerline is longer than centerline.min_leaf_mm={c.min_leaf_mm:g} mm "
                                      f"({raw['branches']} skeleton branches, all pruned)", p, h)
@@ -461,6 +463,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
         g.attrs.pop("node_kind", None)
         g.attrs.pop("isolated_voxels", None)
         return g, {"raw": raw, "pruned_branches": n_pruned, "bubbles_collapsed": n_bubbles, "gap_joins": n_joined, "extended_ends": n_ext,
+                   "fragment_branches_dropped": n_fragments,
                    "smooth_sd_mm": sd, "sample_mm": step}
 
     g, info = st.run("centerline", centerline_stage)

@@ -191,3 +191,25 @@ def test_topcow_label_scan_keeps_its_topology(shared_data):
     sc = LE.score_against_mask(res, label)
     assert sc["recall"]["r>=0.5"]["recall"] >= 0.9
     assert sc["precision_dilated_1voxel"] >= 0.98
+
+
+def test_drop_small_components_keeps_the_tree():
+    from recon.centerline import drop_small_components
+    from recon.graph import VascularGraph
+
+    g = VascularGraph()
+    line = lambda x0, n: np.c_[np.linspace(x0, x0 + n, 6), np.zeros(6), np.zeros(6)]  # noqa: E731
+    a, b, c = g.add_node([0, 0, 0]), g.add_node([30, 0, 0]), g.add_node([30, 10, 0])
+    g.add_branch(a, b, line(0, 30), np.ones(6))
+    g.add_branch(b, c, np.c_[np.full(6, 30.0), np.linspace(0, 10, 6), np.zeros(6)], np.ones(6))
+    d, e = g.add_node([40, 0, 0]), g.add_node([46, 0, 0])
+    g.add_branch(d, e, line(40, 6), np.full(6, 0.4))          # a 6 mm fragment
+    f, h = g.add_node([60, 0, 0]), g.add_node([72, 0, 0])
+    g.add_branch(f, h, line(60, 12), np.full(6, 0.4))         # a 12 mm separate vessel
+    assert drop_small_components(g, min_mm=0.0) == 0
+    assert drop_small_components(g, min_mm=10.0) == 1
+    s = g.summary()
+    assert s["components"] == 2 and s["total_length_mm"] == pytest.approx(52.0)
+    assert set(g.nodes) == {a, b, c, f, h}
+    # the longest component stays whatever its length
+    assert drop_small_components(g, min_mm=1000.0) == 1 and g.summary()["components"] == 1

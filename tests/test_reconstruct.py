@@ -540,7 +540,8 @@ def test_vascusynth_found_and_false_positive_length(shared_data):
 def test_phantom_thin_tubes_are_found():
     """The built-in phantom (pose 0, walls stripped): its four 0.78 mm tubes (1.3 voxels) are found.
 
-    Measured: 0.99 / 0.48 / 1.00 / 0.89 of their length within 0.6 mm (the level set alone:
+    Measured: 0.86 / 0.72 / 0.89 / 0.89 of their length within 0.6 mm (0.99 / 0.48 / 1.00 / 0.89 before the
+    level set kept its initial topology; the level set alone:
     0.00 / 0.00 / 0.06 / 0.00); false-positive length 0.005 of ours.
     """
     from scipy.spatial import cKDTree

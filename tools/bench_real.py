@@ -134,6 +134,9 @@ def run_case(name, kind, spec, out: Path, *, levels: int, seed: int = 0) -> dict
                     "seconds": res.report["seconds_total"], "peak_rss_mb": res.report["peak_rss_mb"]})
         truth_vf = None
     row["warnings"] = res.report.get("warnings", [])
+    L = res.report["stages"].get("levelset", {})
+    row["levelset"] = {k: v for k, v in L.items() if k.startswith(("topology", "thin_vessel_voxels", "thin_vessel_loop",
+                                                                  "vessel_", "init_", "inside_", "seeds"))}
     row["stage_seconds"] = {k: v.get("seconds") for k, v in res.report["stages"].items()}
     png = out / f"{name}.png"
     title = f"{name}: ours (red)" + (", truth (blue, translucent)" if truth_vf is not None else "")
