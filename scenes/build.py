@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -28,13 +29,15 @@ from recon.errors import InputError
 
 from .guidewire import WireParams, wire_preset
 from ._geometry import segment_parameter
-from .mjcf import PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, write_mjcf
+from .mjcf import MM, PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, obj_bytes, write_mjcf
 from .proxies import (ProxyParams, centerline_sections, densify_sections, junction_sections, lumen_deviation,
                       lumen_proxies, refine_sections, ring_points, wall_proxies, wall_radius)
 
-__all__ = ["SceneParams", "build_scene", "scene_ends", "choose_inlet", "push_check", "FORMATS"]
+__all__ = ["Scene", "SceneParams", "assemble_scene", "build_scene", "scene_ends", "choose_inlet", "push_check",
+           "FORMATS"]
 
 FORMATS = ("mjcf", "usd", "usdc", "usdz", "png")
+MESH_FILE = "vessel_surface.obj"     # the surface asset (metres), in ``assets/``
 
 
 @dataclass(frozen=True)
@@ -117,32 +120,99 @@ def _sections_of(graph, surface, params: ProxyParams):
     return sec, src
 
 
-def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035",
-                params: SceneParams = SceneParams()) -> dict:
-    """Build a scene directory from a graph and its smooth surface.
+@dataclass
+class Scene:
+    """A simulation scene in memory: the vessel, its collision proxies, the MuJoCo model and the
+    build report. Nothing is written until :meth:`save` (or :meth:`write`).
+
+    Attributes
+    ----------
+    graph : recon.graph.VascularGraph, mm (validated copy)
+    surface : recon.mesh.VesselSurface (the smooth surface; levels[-1] is the final level)
+    vertices, faces, face_branch : (v, 3) float64 mm, (t, 3) int64, (t,) int64
+        The final level triangulated (outward), as ``vessel.npz`` stores it.
+    sections : dict branch id -> cross-sections the proxies were built on
+    lumen : scenes.proxies.LumenProxies (round cones, mm)
+    walls : scenes.proxies.WallProxies (capsule rings, mm)
+    ends : dict node id -> dict(point, tangent, radius, branch, side, role)
+    inlet : scenes.mjcf.Inlet or None
+    wire : scenes.guidewire.WireParams or None
+    spec : mujoco.MjSpec (its surface mesh held in ``spec.assets``, in metres)
+    model : mujoco.MjModel, compiled from ``spec`` in memory
+    report : dict (what ``scene_report.json`` holds; :meth:`write` adds the files' part)
+    params : SceneParams
+    name : str (the MuJoCo model is ``vascsim_<name>``)
+    """
+
+    graph: object
+    surface: object
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_branch: np.ndarray
+    sections: dict
+    lumen: object
+    walls: object
+    ends: dict
+    inlet: object
+    wire: object
+    spec: object
+    model: object
+    report: dict
+    params: SceneParams
+    name: str = "scene"
+
+    @property
+    def inlet_node(self) -> int | None:
+        return None if self.inlet is None else int(self.inlet.node)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of ``vessel.npz`` (docs/HELPERS.md), mm."""
+        a = self.lumen.arrays()
+        a.update(surface_vertices=self.vertices, surface_faces=self.faces, surface_face_branch=self.face_branch)
+        return a
+
+    def save(self, out_dir, *, formats=("mjcf", "usd"), force: bool = False) -> dict:
+        """Write the scene folder ``out_dir`` whole or not at all (a staged folder moved into place;
+        a non-empty ``out_dir`` is refused unless ``force``). Returns the report."""
+        from recon._files import staged_output_dir
+
+        with staged_output_dir(out_dir, force=force) as tmp:
+            return self.write(tmp, formats=formats)
+
+    def write(self, out_dir, *, formats=("mjcf", "usd")) -> dict:
+        """Write the scene's files into the existing folder ``out_dir`` (see the module docs);
+        returns the report, also written as ``scene_report.json``."""
+        return _write_scene(self, Path(out_dir), _formats(formats))
+
+
+def _formats(formats) -> tuple:
+    formats = tuple(dict.fromkeys(str(f).strip().lower() for f in formats))
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise InputError(f"formats={list(formats)!r}: unknown {bad}; expected some of {list(FORMATS)}")
+    return formats
+
+
+def assemble_scene(graph, surface=None, *, wire="0.035", params: SceneParams = SceneParams(),
+                   name: str = "scene", push_check: bool = True) -> Scene:
+    """Build a :class:`Scene` in memory from a graph and its smooth surface.
 
     Parameters
     ----------
     graph : recon.graph.VascularGraph, mm
     surface : recon.mesh.VesselSurface or None
         None meshes the graph first (``recon.mesh.mesh_graph(graph, levels=2)``).
-    out_dir : path of an existing folder (the CLI passes a staged temporary folder)
-    formats : iterable of ``mjcf``, ``usd`` (.usda), ``usdc``, ``usdz``, ``png``
     wire : preset name, :class:`WireParams`, or None (no guidewire)
     params : SceneParams
-
-    Returns
-    -------
-    dict : the scene report (also written as ``scene_report.json``).
+    name : str
+        The scene's name (MuJoCo model ``vascsim_<name>``).
+    push_check : bool
+        Push the wire ``params.push_steps`` steps and check it stays in the lumen (the report's
+        ``push``); only with a wire.
     """
+    import mujoco
+
     t_all = time.perf_counter()
-    formats = tuple(dict.fromkeys(str(f).strip().lower() for f in formats))
-    bad = [f for f in formats if f not in FORMATS]
-    if bad:
-        raise InputError(f"formats={list(formats)!r}: unknown {bad}; expected some of {list(FORMATS)}")
-    out = Path(out_dir)
-    if not out.is_dir():
-        raise InputError(f"out_dir={str(out)!r}: not an existing folder")
     wp = wire_preset(wire) if wire is not None else None
     g = graph.copy().validate()
     secs = {}
@@ -152,7 +222,7 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
         t0 = time.perf_counter()
         surface = mesh_graph(g, levels=2)
         secs["mesh"] = time.perf_counter() - t0
-    report: dict = {"graph": g.summary(), "formats": list(formats), "files": {}}
+    report: dict = {"graph": g.summary(), "files": {}}
 
     # ---------------------------------------------------------------- proxies
     t0 = time.perf_counter()
@@ -210,65 +280,123 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
     for n, e in ends.items():
         e["role"] = "inlet" if n == inlet_node else "outlet"
 
-    # ---------------------------------------------------------------- vessel.npz + graph.json
-    from recon.graph_io import write_graph
-
-    arrays = lumen.arrays()
-    arrays.update(surface_vertices=V, surface_faces=F, surface_face_branch=FB)
-    _save_npz(out / "vessel.npz", arrays)
-    write_graph(g, out / "graph.json")
-    report["files"].update({"vessel": "vessel.npz", "graph": "graph.json"})
-
-    # ---------------------------------------------------------------- MJCF
+    # ---------------------------------------------------------------- MuJoCo, in memory
     t0 = time.perf_counter()
-    spec = build_mjcf_spec(lumen=lumen, walls=walls, surface_vertices=V, mesh_file="vessel_surface.obj",
+    spec = build_mjcf_spec(lumen=lumen, walls=walls, surface_vertices=V, mesh_file=MESH_FILE,
                            ends=ends, inlet=inlet, wire=wp, options=params.options,
-                           model_name=f"vascsim_{_final_name(out)}",
+                           model_name=f"vascsim_{name}",
                            part_elements=params.mjcf_part_elements, sheath_length_mm=params.sheath_length_mm)
     secs["mjcf_spec"] = time.perf_counter() - t0
-    if "mjcf" in formats or "png" in formats:
+    t0 = time.perf_counter()
+    spec.assets = {MESH_FILE: obj_bytes(V * MM, F)}
+    model = spec.compile()
+    secs["compile"] = time.perf_counter() - t0
+    report["model"] = {"ngeom": int(model.ngeom), "nbody": int(model.nbody), "nv": int(model.nv), "nu": int(model.nu),
+                       "timestep_s": float(model.opt.timestep)}
+    if wp is not None and push_check:
+        outlets = [(e["point"], e["tangent"], e["radius"]) for n, e in ends.items() if n != inlet.node]
+        # against the vessel's own cross-sections: the walls follow them, a lumen merged with a
+        # coarse --merge-tol-mm cuts its bends by up to that tolerance
+        vessel = lumen if pp.merge_tol_mm is None and pp.merge_tol_frac is None else lumen_proxies(sections)
         t0 = time.perf_counter()
-        xml_path, model = write_mjcf(spec, out, surface_vertices=V, surface_faces=F)
-        secs["mjcf_build_write"] = time.perf_counter() - t0
+        report["push"] = push_check_run(model, vessel, inlet, wp, steps=params.push_steps,
+                                        speed_m_s=params.push_speed_m_s, outlets=outlets,
+                                        sheath_length_mm=params.sheath_length_mm, graph=g)
+        secs["push_check"] = time.perf_counter() - t0
+        del mujoco
+    if wp is not None:
+        report["wire"] = wp.summary()
+    report["options"] = asdict(params.options)
+    report["seconds"] = {k: round(v, 4) for k, v in secs.items()}
+    report["seconds"]["assemble"] = round(time.perf_counter() - t_all, 4)
+    return Scene(graph=g, surface=surface, vertices=V, faces=F, face_branch=FB, sections=sections, lumen=lumen,
+                 walls=walls, ends=ends, inlet=inlet, wire=wp, spec=spec, model=model, report=report, params=params,
+                 name=name)
+
+
+def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035",
+                params: SceneParams = SceneParams()) -> dict:
+    """Build a scene directory from a graph and its smooth surface: :func:`assemble_scene`, then
+    :meth:`Scene.write` into the existing folder ``out_dir`` (the CLI passes a staged one).
+
+    Parameters
+    ----------
+    graph : recon.graph.VascularGraph, mm
+    surface : recon.mesh.VesselSurface or None
+        None meshes the graph first (``recon.mesh.mesh_graph(graph, levels=2)``).
+    out_dir : path of an existing folder
+    formats : iterable of ``mjcf``, ``usd`` (.usda), ``usdc``, ``usdz``, ``png``
+    wire : preset name, :class:`WireParams`, or None (no guidewire)
+    params : SceneParams
+
+    Returns
+    -------
+    dict : the scene report (also written as ``scene_report.json``).
+    """
+    formats = _formats(formats)
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise InputError(f"out_dir={str(out)!r}: not an existing folder")
+    # the push check runs on the MuJoCo model, which a USD-only scene does not build
+    scene = assemble_scene(graph, surface, wire=wire, params=params, name=_final_name(out),
+                           push_check="mjcf" in formats or "png" in formats)
+    return scene.write(out, formats=formats)
+
+
+def _write_scene(scene: Scene, out: Path, formats: tuple) -> dict:
+    t_all = time.perf_counter()
+    if not out.is_dir():
+        raise InputError(f"out_dir={str(out)!r}: not an existing folder")
+    report = copy.deepcopy(scene.report)
+    report["formats"] = list(formats)
+    files = report.setdefault("files", {})
+    secs = report.setdefault("seconds", {})
+    g, V, F = scene.graph, scene.vertices, scene.faces
+
+    # ---------------------------------------------------------------- vessel.npz + graph.json
+    from recon._files import atomic_path, atomic_write_text
+    from recon.graph_io import write_graph
+
+    with atomic_path(out / "vessel.npz") as tmp:
+        np.savez_compressed(tmp, **scene.arrays())
+    write_graph(g, out / "graph.json")
+    files.update({"vessel": "vessel.npz", "graph": "graph.json"})
+
+    # ---------------------------------------------------------------- MJCF
+    if "mjcf" in formats or "png" in formats:
         import mujoco
 
-        t0 = time.perf_counter()
-        spec_model = model
-        model = mujoco.MjModel.from_xml_path(str(xml_path))
         from .mjcf import compare_models
 
+        t0 = time.perf_counter()
+        xml_path, _ = write_mjcf(scene.spec, out, surface_vertices=V * 1.0, surface_faces=F, mesh_name=MESH_FILE)
+        secs["mjcf_build_write"] = round(time.perf_counter() - t0, 4)
+        t0 = time.perf_counter()
+        model = mujoco.MjModel.from_xml_path(str(xml_path))
         report["mjcf"] = {"compile_seconds": round(time.perf_counter() - t0, 4), "ngeom": int(model.ngeom),
                           "roundtrip_rtol": 1e-5, "roundtrip_atol": 2e-6,
-                          "roundtrip_differences": compare_models(spec_model, model, rtol=1e-5, atol=2e-6),
+                          "roundtrip_differences": compare_models(scene.model, model, rtol=1e-5, atol=2e-6),
                           "nbody": int(model.nbody), "nv": int(model.nv), "nu": int(model.nu),
                           "timestep_s": float(model.opt.timestep)}
-        report["files"]["mjcf"] = "scene.xml"
+        files["mjcf"] = "scene.xml"
         n_parts = len(list((out / "parts").glob("vessel_part*.xml"))) if (out / "parts").is_dir() else 0
         report["mjcf"]["parts"] = n_parts
         if n_parts:
-            report["files"]["mjcf_parts"] = "parts"
+            files["mjcf_parts"] = "parts"
         # the compiled model as MuJoCo binary: loads in milliseconds where parsing a scene.xml
         # with tens of thousands of geoms takes a while (mujoco #3397)
         mujoco.mj_saveModel(model, str(out / "scene.mjb"), None)
-        report["files"]["mjb"] = "scene.mjb"
-        if wp is not None:
-            outlets = [(e["point"], e["tangent"], e["radius"]) for n, e in ends.items() if n != inlet.node]
-            # against the vessel's own cross-sections: the walls follow them, a lumen merged with a
-            # coarse --merge-tol-mm cuts its bends by up to that tolerance
-            vessel = lumen if pp.merge_tol_mm is None and pp.merge_tol_frac is None else lumen_proxies(sections)
-            pc = push_check(model, vessel, inlet, wp, steps=params.push_steps, speed_m_s=params.push_speed_m_s,
-                            outlets=outlets, sheath_length_mm=params.sheath_length_mm, graph=g)
-            report["push"] = pc
+        files["mjb"] = "scene.mjb"
         if "png" in formats:
             from .render import render_png
 
             t0 = time.perf_counter()
             try:
-                render_png(xml_path, out / "scene.png", size=params.render_size)
-                report["files"]["png"] = "scene.png"
+                render_png(xml_path, out / "scene.png", size=scene.params.render_size)
+                files["png"] = "scene.png"
             except Exception as exc:  # noqa: BLE001 (no GL here: report it, keep the scene)
                 report["render_error"] = f"{type(exc).__name__}: {exc}"
-            secs["render"] = time.perf_counter() - t0
+            secs["render"] = round(time.perf_counter() - t0, 4)
 
     # ---------------------------------------------------------------- USD
     usd_fmts = [f for f in formats if f in ("usd", "usdc", "usdz")]
@@ -276,31 +404,20 @@ def build_scene(graph, surface, out_dir, *, formats=("mjcf", "usd"), wire="0.035
         from .usd import build_stage, validate_stage, write_stage
 
         t0 = time.perf_counter()
-        stage = build_stage(surface=surface, graph=g, lumen=lumen, walls=walls, inlet=inlet, wire=wp,
-                            ends=ends, options=params.options)
+        stage = build_stage(surface=scene.surface, graph=g, lumen=scene.lumen, walls=scene.walls, inlet=scene.inlet,
+                            wire=scene.wire, ends=scene.ends, options=scene.params.options)
         paths = write_stage(stage, out, formats=usd_fmts)
-        secs["usd"] = time.perf_counter() - t0
+        secs["usd"] = round(time.perf_counter() - t0, 4)
         t0 = time.perf_counter()
         errs = validate_stage(stage)
-        secs["usd_validate"] = time.perf_counter() - t0
+        secs["usd_validate"] = round(time.perf_counter() - t0, 4)
         report["usd"] = {"prims": sum(1 for _ in stage.Traverse()), "validation_errors": errs[:20],
                          "validation_error_count": len(errs), "metersPerUnit": 1.0}
-        report["files"].update(paths)
-
-    if wp is not None:
-        report["wire"] = wp.summary()
-    report["options"] = asdict(params.options)
-    report["seconds"] = {k: round(v, 4) for k, v in secs.items()}
-    report["seconds"]["total"] = round(time.perf_counter() - t_all, 4)
-    (out / "scene_report.json").write_text(json.dumps(report, indent=1, default=_json_default), encoding="utf-8")
+        files.update(paths)
+    secs["write"] = round(time.perf_counter() - t_all, 4)
+    secs["total"] = round(secs.get("assemble", 0.0) + secs["write"], 4)
+    atomic_write_text(out / "scene_report.json", json.dumps(report, indent=1, default=_json_default))
     return report
-
-
-def _save_npz(path, arrays) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
 
 
 def _json_default(o):
@@ -483,3 +600,6 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
             "max_excursion_mm": round(worst, 4), "max_excursion_sheath_mm": round(worst_sheath, 4),
             "stable": stable, "inside": bool(stable and worst <= rad), "tolerance_mm": rad,
             "outside_through_outlet": left} | ({"error": error} if error else {})
+
+
+push_check_run = push_check      # (assemble_scene's keyword ``push_check`` hides the function there)

@@ -565,6 +565,8 @@ def write_mjcf(spec, out_dir, *, surface_vertices=None, surface_faces=None,
 
     Returns ``(xml path, compiled model)``.
     """
+    from recon._files import atomic_write_text
+
     out_dir = Path(out_dir)
     (out_dir / "assets").mkdir(parents=True, exist_ok=True)
     if surface_vertices is not None:
@@ -578,22 +580,16 @@ def write_mjcf(spec, out_dir, *, surface_vertices=None, surface_faces=None,
     else:
         (out_dir / PART_DIR).mkdir(exist_ok=True)
         for k, text in enumerate(split.parts):
-            p = out_dir / PART_DIR / f"vessel_part{k}.xml"
-            tmp = p.with_name(f".{p.name}.tmp")
-            tmp.write_text(text, encoding="utf-8")
-            tmp.replace(p)
+            atomic_write_text(out_dir / PART_DIR / f"vessel_part{k}.xml", text)
         split.main.modelfiledir = str(out_dir)
         xml = _attach_parts(split.main.to_xml(), len(split.parts))
     path = out_dir / xml_name
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(xml, encoding="utf-8")
-    tmp.replace(path)
+    atomic_write_text(path, xml)
     return path, model
 
 
-def write_obj(path, vertices, faces) -> None:
-    """Write a triangle (or polygon, list of index lists) mesh as OBJ, 1-based, ``%.9g``."""
-    path = Path(path)
+def obj_bytes(vertices, faces) -> bytes:
+    """A triangle (or polygon, list of index lists) mesh as OBJ text, 1-based, ``%.9g``."""
     V = np.asarray(vertices, float).reshape(-1, 3)
     parts = ["# vascsim vessel surface (metres)\n", ("v %.9g %.9g %.9g\n" * len(V)) % tuple(V.ravel())]
     if isinstance(faces, np.ndarray) and faces.ndim == 2:
@@ -603,12 +599,21 @@ def write_obj(path, vertices, faces) -> None:
             parts.append((("f" + " %d" * F.shape[1] + "\n") * len(F)) % tuple(F.ravel().tolist()))
     else:
         parts += ["f " + " ".join(str(int(i) + 1) for i in f) + "\n" for f in faces]
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(parts), encoding="utf-8")
-    tmp.replace(path)
+    return "".join(parts).encode("utf-8")
 
 
-_SKIP_FIELDS = {"names", "name_bodyadr", "text_data", "paths", "buffer", "signature"}
+def write_obj(path, vertices, faces) -> None:
+    """Write a triangle (or polygon, list of index lists) mesh as OBJ, 1-based, ``%.9g``."""
+    from recon._files import atomic_write_bytes
+
+    atomic_write_bytes(path, obj_bytes(vertices, faces))
+
+
+# text and where it sits: the asset paths differ between a model compiled in memory (its mesh in
+# MjSpec.assets) and the same model loaded from its folder (an absolute path), and so do the sizes
+# of what holds them
+_SKIP_FIELDS = {"names", "name_bodyadr", "text_data", "paths", "buffer", "signature", "npaths", "nbuffer",
+                "mesh_pathadr", "skin_pathadr", "hfield_pathadr", "tex_pathadr", "plugin_pathadr"}
 
 
 def compare_models(m1, m2, *, rtol=1e-6, atol=1e-9) -> list[str]:

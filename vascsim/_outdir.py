@@ -1,54 +1,5 @@
-"""Output folders that appear whole or not at all."""
+"""Output folders that appear whole or not at all (the writers live in :mod:`recon._files`)."""
 
-from __future__ import annotations
-
-import contextlib
-import os
-import shutil
-import tempfile
-from pathlib import Path
-
-from recon.errors import InputError
+from recon._files import atomic_write_bytes, staged_output_dir
 
 __all__ = ["staged_output_dir", "atomic_write_bytes"]
-
-
-@contextlib.contextmanager
-def staged_output_dir(out, *, force: bool = False):
-    """Yield a temporary folder beside ``out``; on success it replaces ``out``.
-
-    Refuses a non-empty ``out`` unless ``force``. On any exception the temporary
-    folder is removed and ``out`` is left as it was.
-    """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise InputError(f"--out {out}: directory is not empty (use --force to replace it)")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    except OSError as e:        # a parent that is a file, no permission, a read-only disk
-        up = next((q for q in out.parents if q.exists()), None)
-        why = f"{up} is a file, not a folder" if up is not None and not up.is_dir() else (e.strerror or str(e))
-        raise InputError(f"--out {out}: cannot create it ({why})") from None
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        old = out.with_name(f".{out.name}.old{os.getpid()}")
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary name in the same folder."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
