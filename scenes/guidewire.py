@@ -15,14 +15,18 @@ next body starts at ``(0, 0, l)``. The base body has a slide joint (push/pull al
 hinge about +z (rotation), each driven by a velocity servo. Masses come from ``density``.
 
 Presets (``WIRE_PRESETS``) follow the three common outer diameters (0.014", 0.018", 0.035"), with
-push force limits of 0.2, 0.4 and 1 N (the order of the forces used to advance such wires; MuJoCo's
+push force limits of 0.5, 0.6 and 1 N (the order of the forces used to advance such wires; MuJoCo's
 contacts are soft in acceleration, so a light wire pushed much harder sinks into the wall). Their
 ``E`` is that of superelastic nitinol (austenite, ~60 GPa) applied to the full outer diameter,
-as the issue asks; real wires with a thinner core over a coil or jacket are softer, so calibrate
-``youngs_modulus_gpa`` against a bench measurement when it matters. Their shafts have a sliding
-friction of 0.1 (PTFE-like); their soft tips are hydrophilic-coated and frictionless
-(``tip_friction`` 0; wet hydrophilic coatings measure ~0.01-0.05), which makes a tip contact
-one constraint row.
+as the issue asks; the navigation wires (0.014", 0.018") have a tapered core: their distal
+140 mm (170 mm) has a tenth of that EI (``distal_stiffness_ratio``, a ~0.2 mm core under a coil),
+as neurovascular and peripheral wires do. A solid 0.356 mm nitinol rod along the whole wire
+(EI 4.7e-5 N m^2) needs ``EI kappa^2 / 2`` = 0.9 N of push for every millimetre that enters a bend
+of 5 mm radius: the wire stopped at the first bend of a carotid siphon under its 0.2 N push.
+Calibrate ``youngs_modulus_gpa`` and the ratios against a bench measurement when it matters.
+Their shafts have a sliding friction of 0.1 (PTFE-like); their soft tips are hydrophilic-coated
+and frictionless (``tip_friction`` 0; wet hydrophilic coatings measure ~0.01-0.05), which makes
+a tip contact one constraint row.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np
 
 from recon.errors import InputError
 
-__all__ = ["WireParams", "WIRE_PRESETS", "wire_preset", "guidewire_spec", "INCH_MM"]
+__all__ = ["WireParams", "WIRE_PRESETS", "wire_preset", "guidewire_spec", "INCH_MM", "TIP_SHAPES", "tip_shape"]
 
 INCH_MM = 25.4
 
@@ -59,6 +63,13 @@ class WireParams:
         Tip EI as a fraction of the shaft EI.
     tip_angle_deg : float
         Total rest bend of the tip (0 = straight tip).
+    distal_length_mm : float
+        Length of the flexible distal shaft before the soft tip (0: none): the tapered core of
+        a navigation wire, whose thin core (under a coil or polymer jacket that adds little
+        bending stiffness) is far softer than the proximal shaft.
+    distal_stiffness_ratio : float
+        EI of that distal shaft as a fraction of the shaft EI (a solid core of diameter
+        ``d_core`` inside the outer diameter ``d``: ``(d_core / d) ** 4``).
     density_kg_m3 : float
     friction : float
         Sliding friction coefficient against the wall (hydrophilic coatings: ~0.05-0.1).
@@ -98,6 +109,8 @@ class WireParams:
     tip_length_mm: float = 10.0
     tip_stiffness_ratio: float = 0.1
     tip_angle_deg: float = 30.0
+    distal_length_mm: float = 0.0
+    distal_stiffness_ratio: float = 1.0
     density_kg_m3: float = 6450.0
     friction: float = 0.1
     tip_friction: float | None = None
@@ -124,6 +137,11 @@ class WireParams:
             raise InputError(f"wire {self.name!r}: joint={self.joint!r}, expected 'ball' or 'hinge'")
         if not (0 <= self.tip_length_mm < self.length_mm):
             raise InputError(f"wire {self.name!r}: tip_length_mm={self.tip_length_mm!r}, expected 0 <= tip < length")
+        if not (isinstance(self.distal_length_mm, (int, float)) and 0 <= self.distal_length_mm < self.length_mm):
+            raise InputError(f"wire {self.name!r}: distal_length_mm={self.distal_length_mm!r}, expected 0 <= distal < length")
+        v = self.distal_stiffness_ratio
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= 1):
+            raise InputError(f"wire {self.name!r}: distal_stiffness_ratio={v!r}, expected 0 < ratio <= 1")
         if not (0 <= self.insert_mm <= self.length_mm):
             raise InputError(f"wire {self.name!r}: insert_mm={self.insert_mm!r}, expected 0 <= insert <= length")
         if not (0 <= self.tip_angle_deg <= 180):
@@ -173,9 +191,21 @@ class WireParams:
         l = self.segment_length_mm * 1e-3
         k = np.full(self.segments - 1, self.bending_stiffness_nm2 / l)
         nt = self.tip_segments
+        nd = self.distal_segments
+        if nd:
+            k[len(k) - nt - nd:len(k) - nt] *= self.distal_stiffness_ratio
         if nt:
             k[-nt:] *= self.tip_stiffness_ratio
         return k
+
+    @property
+    def distal_segments(self) -> int:
+        """Number of joints of the flexible distal shaft (between the proximal shaft and the tip);
+        the joint at the base always keeps the shaft's stiffness."""
+        if self.distal_length_mm <= 0:
+            return 0
+        free = self.segments - 2 - self.tip_segments
+        return int(min(max(free, 0), max(1, round(self.distal_length_mm / self.segment_length_mm))))
 
     def rest_angles(self) -> np.ndarray:
         """Rest bend of joints 1..n-1, rad (the shaped tip)."""
@@ -203,18 +233,53 @@ class WireParams:
 
 WIRE_PRESETS: dict[str, WireParams] = {
     # neurovascular / coronary: 0.014" = 0.3556 mm
+    # (a tapered core: the distal 140 mm has a tenth of the shaft's EI, a ~0.2 mm core)
     "0.014": WireParams("0.014", outer_diameter_mm=0.014 * INCH_MM, length_mm=160.0, segments=80,
                         tip_length_mm=6.0, tip_angle_deg=45.0, tip_stiffness_ratio=0.05,
-                        tip_friction=0.0, push_force_max_n=0.2),
+                        distal_length_mm=140.0, distal_stiffness_ratio=0.1,
+                        tip_friction=0.0, push_force_max_n=0.5),
     # peripheral: 0.018" = 0.4572 mm
     "0.018": WireParams("0.018", outer_diameter_mm=0.018 * INCH_MM, length_mm=200.0, segments=80,
                         tip_length_mm=10.0, tip_angle_deg=45.0, tip_stiffness_ratio=0.05,
-                        tip_friction=0.0, push_force_max_n=0.4),
+                        distal_length_mm=170.0, distal_stiffness_ratio=0.1,
+                        tip_friction=0.0, push_force_max_n=0.6),
     # aortic / general: 0.035" = 0.889 mm (angled hydrophilic wire)
     "0.035": WireParams("0.035", outer_diameter_mm=0.035 * INCH_MM, length_mm=300.0, segments=80,
                         tip_length_mm=30.0, tip_angle_deg=45.0, tip_stiffness_ratio=0.02,
                         tip_friction=0.0, push_force_max_n=1.0),
 }
+
+
+# tip shapes people use (``tip_shape``): name -> (total rest bend in degrees, share of the soft tip it
+# is spread over, from the distal end); an angled tip bends over its last few millimetres, a J tip
+# curls back on itself
+TIP_SHAPES: dict[str, tuple[float, float]] = {
+    "straight": (0.0, 1.0),
+    "angled45": (45.0, 1.0),
+    "angled60": (60.0, 1.0),
+    "angled90": (90.0, 1.0),
+    "J": (180.0, 1.0),
+}
+
+
+def tip_shape(wire: WireParams, name: str) -> WireParams:
+    """``wire`` with the shaped tip ``name`` (a key of :data:`TIP_SHAPES`; ``"angled<deg>"`` for any
+    angle from 0 to 180 degrees): the rest bend spread over the soft tip's joints."""
+    key = str(name).strip()
+    if key in TIP_SHAPES:
+        ang = TIP_SHAPES[key][0]
+    elif key.lower() == "j":
+        ang = TIP_SHAPES["J"][0]
+    elif key.lower().startswith("angled"):
+        try:
+            ang = float(key[6:])
+        except ValueError:
+            raise InputError(f"tip shape {name!r}: expected one of {sorted(TIP_SHAPES)} or angled<degrees>") from None
+    else:
+        raise InputError(f"tip shape {name!r}: expected one of {sorted(TIP_SHAPES)} or angled<degrees>")
+    if not 0 <= ang <= 180:
+        raise InputError(f"tip shape {name!r}: the angle must be 0..180 degrees")
+    return replace(wire, tip_angle_deg=float(ang))
 
 
 def wire_preset(name, **overrides) -> WireParams:

@@ -29,6 +29,7 @@ import numpy as np
 from recon.errors import InputError
 
 __all__ = ["VesselPath", "plan_path", "resolve_target", "reachable_ends", "branch_polylines", "DriveParams",
+           "route_turns", "choose_tip",
            "Driver", "pose_wire_along", "stabilise_servos", "restore_servos", "STOP_REASONS"]
 
 STOP_REASONS = ("reached", "stuck", "escaped", "unstable", "budget")
@@ -238,21 +239,31 @@ def resolve_target(graph, target, *, inlet_node: int):
 
 
 def plan_path(graph, lumen: dict, *, inlet_node: int, target, via_branch: int | None = None,
-              polylines: dict | None = None, cache: dict | None = None) -> VesselPath:
+              polylines: dict | None = None, cache: dict | None = None, avoid=()) -> VesselPath:
     """Shortest route (by branch length) from ``inlet_node`` to ``target`` (see :func:`resolve_target`),
     through ``via_branch`` when given (the shortest route that runs along that branch).
     ``polylines``: :func:`branch_polylines` of ``lumen`` if already at hand. ``cache``: a dict kept
     by the caller between calls on the same graph (re-planning through many branches of a large
-    tree then costs one shortest-path search each, not one per joint of the route)."""
+    tree then costs one shortest-path search each, not one per joint of the route). ``avoid``:
+    branch ids the route must not use (a place where the wire failed; the planning cache is not
+    used then)."""
     polys = polylines if polylines is not None else branch_polylines(lumen)
     missing = [b for b in graph.branches if b not in polys]
     if missing:
         raise InputError(f"lumen: no round cones for branches {missing[:5]} of the graph")
     if inlet_node not in graph.nodes:
         raise InputError(f"inlet_node={inlet_node!r}: not a node of the graph")
-    lengths = {b: float(polys[b][2][-1]) for b in graph.branches}
+    true_lengths = {b: float(polys[b][2][-1]) for b in graph.branches}
+    lengths = true_lengths
+    if avoid:
+        lengths = {b: (np.inf if b in avoid else L) for b, L in true_lengths.items()}
+        cache = None
     kind, value, label = resolve_target(graph, target, inlet_node=inlet_node)
-    goal_cost = _goal_costs(graph, polys, lengths, kind, value, label)   # node -> (cost to target, tail)
+    goal_cost = _goal_costs(graph, polys, true_lengths, kind, value, label)   # node -> (cost to target, tail)
+    if avoid and kind == "point":
+        goal_cost = {n: c for n, c in goal_cost.items() if c[1] is None or c[1][0] not in avoid}
+        if not goal_cost:
+            raise InputError(f"target {label}: on an avoided branch")
     rc = _route_cache(graph, cache)
     adj = rc["adj"]
     gkey = ("goal", kind, tuple(np.asarray(value, float).ravel().tolist()) if kind == "point" else value)
@@ -284,7 +295,9 @@ def plan_path(graph, lumen: dict, *, inlet_node: int, target, via_branch: int | 
             raise InputError(f"target {label}: no route through branch {via_branch}")
         _, (s1, b1), u, v, s2, b2, t2 = best
         seq, bseq, tail = s1 + s2, b1 + [via_branch] + b2, t2
-    return _assemble(graph, polys, lengths, seq, bseq, tail, label, to_goal)
+    if not all(np.isfinite(lengths[b]) for b in bseq):
+        raise InputError(f"target {label}: no route that avoids branches {sorted(avoid)}")
+    return _assemble(graph, polys, true_lengths, seq, bseq, tail, label, to_goal)
 
 
 def _goal_costs(graph, polys, lengths, kind, value, label):
@@ -451,6 +464,35 @@ def reachable_ends(graph, lumen: dict, *, inlet_node: int, wire_radius_mm: float
             out.append((int(n), p.length_mm))
     out.sort(key=lambda e: (-e[1], e[0]))
     return out
+
+
+def route_turns(path: VesselPath) -> list[tuple[float, int, float, bool]]:
+    """``(s mm, node, turn degrees, steer)`` at every joint of the route: the angle between the
+    route's direction over ``max(2, 2 r)`` before the joint and after it."""
+    out = []
+    for s_j, node, steer in path.joints:
+        r = path.radius_at(s_j)
+        look = max(2.0, 2.0 * r)
+        a = path.at(s_j) - path.at(s_j - look)
+        b = path.at(s_j + look) - path.at(s_j)
+        na, nb = np.linalg.norm(a), np.linalg.norm(b)
+        ang = 0.0 if na <= 0 or nb <= 0 else math.degrees(math.acos(float(np.clip(a @ b / (na * nb), -1, 1))))
+        out.append((float(s_j), int(node), ang, bool(steer)))
+    return out
+
+
+def choose_tip(path: VesselPath) -> str:
+    """The tip shape (:data:`scenes.guidewire.TIP_SHAPES`) for a route: an angled tip bent at least
+    as much as the sharpest turn the tip has to be pointed into (the joints where it steers), so
+    that the rolled tip can point into the branch: ``angled45`` up to 45 degrees, ``angled60`` up
+    to 60, ``angled90`` beyond."""
+    turns = [a for _, _, a, steer in route_turns(path) if steer]
+    worst = max(turns, default=0.0)
+    if worst <= 45.0:
+        return "angled45"
+    if worst <= 60.0:
+        return "angled60"
+    return "angled90"
 
 
 # ----------------------------------------------------------------------------- model helpers
@@ -678,7 +720,8 @@ class DriveParams:
     steer_min_frac : float       steer only where the path ahead leaves the tip axis by this fraction
     preview_radii : float        start aiming at the next joint's branch this many local radii
                                  (plus the lookahead) before the joint
-    target_tol_mm : float or None reached when the tip is this close to the target (default max(1, r))
+    target_tol_mm : float or None reached when the tip is this close to the target (default max(2 mm, r),
+                                 r the target vessel's radius: stEVE counts 5 mm, CathSim 4 mm)
     stuck_window_steps : int     no progress of at least ``stuck_progress_mm`` in this many steps = stuck
     stuck_progress_mm : float
     retract_mm : float           pull back this far (plus a local radius) in a recovery
@@ -699,10 +742,16 @@ class DriveParams:
     stuck_window_steps: int = 300
     stuck_progress_mm: float = 0.5
     retract_mm: float = 4.0
-    max_retries: int = 6
+    max_retries: int = 12
     settle_steps: int = 200
+    roll: str = "tip"
+    push_boost_per_s: float = 20.0
+    astray_steps: int = 20
+    site_retries: int = 3
 
     def __post_init__(self):
+        if self.roll not in ("tip", "hub"):
+            raise InputError(f"roll={self.roll!r}: expected 'tip' or 'hub'")
         if not (self.push_speed_m_s > 0 and math.isfinite(self.push_speed_m_s)):
             raise InputError(f"push_speed_m_s={self.push_speed_m_s!r}: expected a positive speed in m/s")
         for f in ("stuck_window_steps", "max_retries", "settle_steps"):
@@ -721,6 +770,9 @@ class DriveState:
     held: int = 0                # steps spent waiting at a joint for the tip to turn
     retract_to: float = 0.0
     spin_bias: float = 0.0
+    roll_offset: float = 0.0     # aim this far (rad, about the route) off the route's turn, after a failure
+    offset_until: float = 0.0    # ... until the tip is past this arc length (mm)
+    astray: int = 0              # consecutive steps with the tip in another vessel than the route's
     reason: str | None = None
 
 
@@ -738,9 +790,17 @@ class Driver:
     """
 
     def __init__(self, monitor, path: VesselPath, params: DriveParams = DriveParams(), *, seed: int = 0,
-                 replan=None, graph=None, polylines=None):
+                 replan=None, graph=None, polylines=None, reroute=None):
+        import mujoco
+
         self.mon, self.path, self.p = monitor, path, params
         self.replan = replan          # branch id -> VesselPath through it (or None), for loops
+        self.reroute = reroute        # frozenset of branches to avoid -> another VesselPath (or None)
+        self._route_set = set(path.branches)
+        self._site_fails = {}         # failures per place along the route (arc length bucket)
+        self._avoid = set()
+        self.events = []              # every recovery: step, arc length, why, branch
+        self._tip_site = mujoco.mj_name2id(monitor.model, mujoco.mjtObj.mjOBJ_SITE, monitor.chain.prefix + "wire_tip")
         self.graph = graph            # with polylines (branch_polylines): tells a wrong turn at a joint
         self.polylines = polylines or {}
         self._alts, self._alts_path = None, None
@@ -759,7 +819,7 @@ class Driver:
         ref = [float(m.qpos_spring[m.jnt_qposadr[j]]) * float(m.jnt_axis[j][0]) for j in js]
         self._bend_sign = 1.0 if (sum(ref) >= 0) else -1.0
         r_t = path.radius_at(path.length_mm)
-        self.tol = params.target_tol_mm if params.target_tol_mm is not None else max(1.0, r_t)
+        self.tol = params.target_tol_mm if params.target_tol_mm is not None else max(2.0, r_t)
         self._spring_ref = m.qpos_spring.copy()
         self._bend_qpos = np.array([m.jnt_qposadr[j] for _, js in _wire_joints(m, self.chain) for j in js
                                     if m.jnt_type[j] == 3], int)       # hinges (ball references are quaternions)
@@ -768,10 +828,30 @@ class Driver:
         if self._ramp:  # load the wire gently: no drop onto the sheath, no snap of the shaped tip
             m.qpos_spring[self._bend_qpos] = 0.0
             m.opt.gravity[:] = 0.0
+        # the shaped tip's hinge pairs (x then y) and their rest bends, for rolling the tip (DriveParams.roll)
+        tip_x, tip_y, amp = [], [], []
+        for _, js in _wire_joints(m, self.chain)[k0:]:
+            h = [j for j in js if m.jnt_type[j] == 3]
+            if len(h) == 2 and np.allclose(m.jnt_axis[h[0]], [1, 0, 0]) and np.allclose(m.jnt_axis[h[1]], [0, 1, 0]):
+                tip_x.append(int(m.jnt_qposadr[h[0]]))
+                tip_y.append(int(m.jnt_qposadr[h[1]]))
+                amp.append(float(self._spring_ref[m.jnt_qposadr[h[0]]]))
+        self._tip_x, self._tip_y, self._tip_amp = np.array(tip_x, int), np.array(tip_y, int), np.array(amp)
+        self.roll_mode = params.roll if (params.roll == "hub" or len(tip_x)) else "hub"
+        if self.roll_mode == "hub" and self.chain.spin_actuator < 0:
+            self.roll_mode = "none"
+        self.roll = 0.0               # the tip's roll about its own axis (roll="tip"), rad
+        self._boost = 0.0             # the push command's integral share (m/s)
+        self._push_dof = int(m.jnt_dofadr[self.chain.push_joint]) if self.chain.push_joint >= 0 else -1
+        self._spin_sign = 0.0         # the last turning direction (kept through the +-pi flip of the error)
         # a random initial roll of the shaped tip (the seed's effect)
-        if self.chain.spin_joint >= 0:
+        phi0 = float(self.rng.uniform(-math.pi, math.pi))
+        if self.roll_mode == "tip":
+            self.roll = phi0
+            self._apply_roll(0.0 if self._ramp else 1.0)
+        elif self.chain.spin_joint >= 0:
             qa = int(m.jnt_qposadr[self.chain.spin_joint])
-            monitor.data.qpos[qa] = float(self.rng.uniform(-math.pi, math.pi))
+            monitor.data.qpos[qa] = phi0
         self.series = {k: [] for k in ("s_tip_mm", "ctrl_push", "ctrl_spin", "heading_error_rad", "phase")}
 
     @property
@@ -788,6 +868,16 @@ class Driver:
         m.qpos_spring[self._bend_qpos] = self._spring_ref[self._bend_qpos]
         m.opt.gravity[:] = self._gravity
 
+    def _apply_roll(self, f: float = 1.0) -> None:
+        """Turn the shaped tip's rest bend by :attr:`roll` about the tip's own axis (``f``: the
+        settle ramp's share of the bend): a hinge pair's reference angles ``(a cos roll, a sin roll)``
+        bend toward ``(sin roll, -cos roll)`` of the parent frame instead of ``-y``."""
+        if not len(self._tip_x):
+            return
+        qs = self.mon.model.qpos_spring
+        qs[self._tip_x] = f * self._tip_amp * math.cos(self.roll)
+        qs[self._tip_y] = f * self._tip_amp * math.sin(self.roll)
+
     def _tip_geometry(self, data, ax):
         """The unit direction the shaped tip bends toward, seen across the unit direction ``ax``
         (three floats each): from the shaft body's own frame (the tip's rest bend turns about that
@@ -797,7 +887,11 @@ class Driver:
         k0 = max(1, ch.n - self.n_tip)                 # first capsule of the shaped tip
         R = data.xmat[ch.bodies[k0 - 1]].tolist()      # row-major 3 x 3: the y axis is R[1], R[4], R[7]
         g = -self._bend_sign
-        bx, by, bz = g * R[1], g * R[4], g * R[7]
+        if self.roll_mode == "tip":     # the rest bend turned by the roll: toward sin(roll) x - cos(roll) y
+            c, sn = math.cos(self.roll), math.sin(self.roll)
+            bx, by, bz = (-g * sn * R[0] + g * c * R[1], -g * sn * R[3] + g * c * R[4], -g * sn * R[6] + g * c * R[7])
+        else:
+            bx, by, bz = g * R[1], g * R[4], g * R[7]
         c = bx * ax[0] + by * ax[1] + bz * ax[2]
         bx, by, bz = bx - c * ax[0], by - c * ax[1], bz - c * ax[2]
         nb = math.sqrt(bx * bx + by * by + bz * bz)
@@ -819,10 +913,13 @@ class Driver:
         m = self.mon.model
         push_max, spin_max = self._ctrl_max(m)
         push, spin, err = 0.0, 0.0, 0.0
-        if st.phase == "settle":
+        settling = st.phase == "settle"
+        if settling:
             x = min(1.0, (self.steps + 1) / max(1, p.settle_steps))
             f = x * x * (3.0 - 2.0 * x)                 # smoothstep: no jerk at either end
             m.qpos_spring[self._bend_qpos] = f * self._spring_ref[self._bend_qpos]
+            if self.roll_mode == "tip":
+                self._apply_roll(f)
             m.opt.gravity[:] = f * self._gravity
             if self.steps + 1 >= p.settle_steps:
                 st.phase = "advance"
@@ -853,7 +950,15 @@ class Driver:
                 cr = (by * uz - bz * uy, bz * ux - bx * uz, bx * uy - by * ux)
                 err = math.atan2(ax[0] * cr[0] + ax[1] * cr[1] + ax[2] * cr[2],
                                  bx * ux + by * uy + bz * uz)
+                if st.roll_offset:
+                    err = math.remainder(err + st.roll_offset, 2 * math.pi)
                 spin = p.spin_gain_per_s * err
+                # near +-pi the error's sign flips with every wobble: keep turning the way it was turning
+                if abs(err) > 0.8 * math.pi and self._spin_sign != 0.0 and spin * self._spin_sign < 0:
+                    spin = -spin
+        if spin != 0.0:
+            self._spin_sign = 1.0 if spin > 0 else -1.0
+        if not settling:
             speed = min(p.push_speed_m_s, push_max)
             holding = False
             if near_joint and abs(err) > math.pi / 4:
@@ -865,18 +970,33 @@ class Driver:
             if self.path.length_mm - st.s_tip < 3 * self.tol:
                 speed *= 0.5
             if st.phase == "advance":
-                push = speed
+                # a speed asked of a force-limited hand: the servo's force is kv (ctrl - v), so where
+                # the wire resists, the command rises (up to the control limit) until the hub moves at
+                # the speed asked (integral action; no force beyond the servo's limit)
+                if speed > 0 and self._push_dof >= 0:
+                    v = float(d.qvel[self._push_dof])
+                    self._boost = min(max(self._boost + float(m.opt.timestep) * p.push_boost_per_s * (speed - v), 0.0),
+                                      max(push_max - speed, 0.0))
+                else:
+                    self._boost = 0.0
+                push = speed + self._boost
                 if holding:
                     st.best_step = self.steps          # waiting for the turn is not being stuck
                 elif self.steps - st.best_step > p.stuck_window_steps // 3:
                     push = push_max   # no progress: push as hard as the servo can (force = kv * ctrl at stall)
-            else:  # retract, turning the tip away from the heading that failed
-                push = -speed
-                spin = st.spin_bias
+            else:  # retract, turning the tip to the next aim already
+                self._boost = 0.0
+                push = -min(p.push_speed_m_s, push_max)
         push = min(max(float(push), -push_max), push_max)
         spin = min(max(float(spin), -spin_max), spin_max)
         d.ctrl[ch.push_actuator] = push
-        if ch.spin_actuator >= 0:
+        if self.roll_mode == "tip" and not settling:
+            # the tip's rest bend turns at the commanded rate; the hub holds still
+            self.roll = math.remainder(self.roll + spin * float(m.opt.timestep), 2 * math.pi)
+            self._apply_roll(1.0)
+            if ch.spin_actuator >= 0:
+                d.ctrl[ch.spin_actuator] = 0.0
+        elif ch.spin_actuator >= 0:
             d.ctrl[ch.spin_actuator] = spin
         self.series["ctrl_push"].append(push)
         self.series["ctrl_spin"].append(spin if ch.spin_actuator >= 0 else 0.0)
@@ -949,33 +1069,78 @@ class Driver:
         if st.phase == "settle":
             return
         off = self._off_route(T, s, dist)
-        wrong = off is not None or dist > 2.0 * r_loc + wc.radius_mm
+        # the tip in another vessel than the route's, away from any joint of the route: vessels that
+        # touch or overlap (hand-traced trees are full of them) let it cross where the graph has no
+        # joint; it is out of the route's own lumen and its nearest wall is another branch's
+        b_tip = int(wc.branch[-1]) if len(wc.branch) else -1
+        if off is None and b_tip >= 0 and b_tip not in self._route_set and dist > r_loc + wc.radius_mm:
+            st.astray += 1
+        else:
+            st.astray = 0
+        astray = st.astray >= p.astray_steps
+        wrong = off is not None or astray or dist > 2.0 * r_loc + wc.radius_mm
         if off is not None and self.replan is not None:
             # the tip took another branch: keep going if that one also leads to the target (a loop)
             alt = self.replan(int(off))
             if alt is not None and alt.length_mm <= 1.25 * self.path.length_mm:
-                self.path = alt
-                self.switches += 1
-                s, dist = alt.project(T)
-                st.s_tip = s
-                st.s_best, st.best_step = s, self.steps
-                self.tol = p.target_tol_mm if p.target_tol_mm is not None else max(1.0, alt.radius_at(alt.length_mm))
+                self._switch(alt, T)
                 return
         if st.phase == "advance":
             if s > st.s_best + p.stuck_progress_mm:
                 st.s_best, st.best_step = s, self.steps
+            if st.roll_offset != 0.0 and s > st.offset_until:
+                st.roll_offset = 0.0          # past the place that failed: aim along the route again
             if wrong or self.steps - st.best_step > p.stuck_window_steps:
-                if st.retries >= p.max_retries:
-                    st.reason = "stuck"
-                    return
-                st.retries += 1
-                st.phase = "retract"
-                joint_before = [js for js, _, _ in self.path.joints if js <= s + r_loc]
-                back = p.retract_mm + r_loc
-                st.retract_to = max(0.0, min(s - back, (joint_before[-1] - 2 * r_loc) if joint_before else s - back))
-                st.spin_bias = float(self.rng.choice([-1.0, 1.0])) * math.pi  # half a turn per second
+                self._recover(s, r_loc, "wrong_turn" if wrong else "stall", b_tip)
         elif st.phase == "retract":
             if s <= st.retract_to or self.steps - st.best_step > 4 * p.stuck_window_steps:
                 st.phase = "advance"
                 st.best_step = self.steps
                 st.s_best = s
+
+    def _switch(self, alt: "VesselPath", T) -> None:
+        st, p = self.state, self.p
+        self.path = alt
+        self._route_set = set(alt.branches)
+        self.switches += 1
+        s, _ = alt.project(T)
+        st.s_tip = s
+        st.s_best, st.best_step = s, self.steps
+        self.tol = p.target_tol_mm if p.target_tol_mm is not None else max(2.0, alt.radius_at(alt.length_mm))
+
+    def _recover(self, s: float, r_loc: float, why: str, b_tip: int) -> None:
+        """A wrong turn or a stall at the route's arc length ``s``: pull back a little behind the
+        place, and come again with the tip rolled another way (a quarter turn, the other quarter,
+        half a turn); after ``site_retries`` failures at one place, take another route to the
+        target when the graph has one (a loop's other side), else stop as stuck after
+        ``max_retries`` recoveries in all."""
+        st, p = self.state, self.p
+        site = max(st.s_best, s) if why == "stall" else s
+        key = int(site // max(2.0, 2.0 * r_loc))
+        n = self._site_fails.get(key, 0) + 1
+        self._site_fails[key] = n
+        self.events.append({"step": self.steps, "s_mm": round(float(site), 2), "why": why,
+                            "branch": int(self.path.branch[min(int(np.searchsorted(self.path.s, site)), len(self.path.s) - 1)]),
+                            "tip_branch": b_tip})
+        if n > p.site_retries and self.reroute is not None:
+            b_here = int(self.path.branch[min(int(np.searchsorted(self.path.s, site)), len(self.path.s) - 1)])
+            self._avoid.add(b_here)
+            alt = self.reroute(frozenset(self._avoid))
+            if alt is not None:
+                self._switch(alt, self.mon.data.site_xpos[self._tip_site] / MM if self._tip_site >= 0 else alt.points[0])
+                self._site_fails.clear()
+                st.phase = "retract"
+                st.retract_to = max(0.0, min(st.s_tip, site) - (p.retract_mm + r_loc))
+                st.roll_offset = 0.0
+                st.best_step = self.steps
+                return
+        if st.retries >= p.max_retries:
+            st.reason = "stuck"
+            return
+        st.retries += 1
+        st.phase = "retract"
+        st.retract_to = max(0.0, site - (p.retract_mm + r_loc))
+        offsets = (0.5 * math.pi, -0.5 * math.pi, math.pi, 0.25 * math.pi, -0.25 * math.pi, 0.0)
+        st.roll_offset = offsets[(n - 1) % len(offsets)]
+        st.offset_until = site + 2.0 * r_loc + 2.0
+        st.best_step = self.steps

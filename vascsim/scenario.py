@@ -33,7 +33,7 @@ import numpy as np
 
 from recon.errors import InputError
 
-__all__ = ["Scene", "load_scene", "run_scenario", "RunResult", "write_run", "write_run_usd", "write_frames_png"]
+__all__ = ["Scene", "load_scene", "run_scenario", "reshape_wire", "RunResult", "write_run", "write_run_usd", "write_frames_png"]
 
 MM = 1e-3
 
@@ -255,6 +255,48 @@ def _copy_wire_parameters(full, lean) -> bool:
     return True
 
 
+def reshape_wire(model, wire, *, prefix: str = "wire/") -> None:
+    """Give the wire of ``model`` (hinge joints, built by :func:`scenes.guidewire.guidewire_spec`)
+    the bending stiffness, damping, shaped tip, tip friction and push servo of ``wire`` (a
+    :class:`scenes.guidewire.WireParams` with the same diameter, length and segment count): a
+    scene built with one preset runs another tip shape or stiffness without being rebuilt (the
+    capsule geometry and masses are the same). Changes ``model`` in place."""
+    import mujoco
+
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(model.ngeom)]
+    geoms = {int(n.removeprefix(prefix + "wire_geom")): g for g, n in enumerate(names)
+             if n.startswith(prefix + "wire_geom") and n.removeprefix(prefix + "wire_geom").isdigit()}
+    if len(geoms) != wire.segments:
+        raise InputError(f"wire {wire.name!r}: {wire.segments} segments, the scene's wire has {len(geoms)}")
+    g0 = geoms[0]
+    if (abs(2e3 * model.geom_size[g0, 0] - wire.outer_diameter_mm) > 1e-3 * wire.outer_diameter_mm
+            or abs(2e3 * model.geom_size[g0, 1] * wire.segments - wire.length_mm) > 1e-3 * wire.length_mm):
+        raise InputError(f"wire {wire.name!r}: diameter or length differ from the scene's wire "
+                         f"({2e3 * model.geom_size[g0, 0]:.4g} mm, {2e3 * model.geom_size[g0, 1] * wire.segments:.4g} mm)")
+    k, rest, nt = wire.joint_stiffness(), wire.rest_angles(), wire.tip_segments
+    for i in range(1, wire.segments):
+        for ax, ref in (("x", float(rest[i - 1])), ("y", 0.0)):
+            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{prefix}wire_bend{i}{ax}")
+            if j < 0:
+                raise InputError(f"wire {wire.name!r}: the scene's wire has no hinge {prefix}wire_bend{i}{ax} "
+                                 f"(only hinge wires can be reshaped)")
+            model.jnt_stiffness[j] = k[i - 1]
+            model.dof_damping[model.jnt_dofadr[j]] = k[i - 1] * wire.damping_time_s
+            model.qpos_spring[model.jnt_qposadr[j]] = ref
+    for i, g in geoms.items():
+        tip = i >= wire.segments - nt
+        mu = wire.tip_friction_value if tip else wire.friction
+        model.geom_friction[g, 0] = mu
+        model.geom_condim[g] = 3 if mu > 0 else 1
+    a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, prefix + "wire_push")
+    if a >= 0:
+        kv = wire.push_force_max_n / wire.push_speed_max_m_s
+        model.actuator_gainprm[a, 0] = kv
+        model.actuator_biasprm[a, 2] = -kv
+        model.actuator_forcerange[a] = [-wire.push_force_max_n, wire.push_force_max_n]
+        model.actuator_ctrlrange[a] = [-wire.push_speed_max_m_s, wire.push_speed_max_m_s]
+
+
 @dataclass
 class RunResult:
     summary: dict
@@ -268,18 +310,25 @@ class RunResult:
 def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, seed: int = 0,
                  geometry: str = "capsules", drive=None, penalty=None, samples_per_segment: int = 2,
                  frame_every: int = 10, stabilise: bool = True, device: str = "cpu",
-                 lean: bool = True) -> RunResult:
+                 lean: bool = True, wire=None, tip: str | None = None) -> RunResult:
     """Drive the scene's wire from the inlet to ``target`` (None: the farthest reachable end).
 
     ``scene`` is a :class:`Scene` or a scene directory. Each run steps its own copy of the scene's
     model, so runs are independent and deterministic for a ``seed`` (which sets the initial roll
     of the tip and the turning direction of recoveries). ``steps`` is the budget; ``frame_every`` the stride of the
-    recorded frames.
+    recorded frames. ``wire``: a :class:`scenes.guidewire.WireParams` (or a preset name) to run
+    instead of the scene's wire, of the same diameter, length and segments (another tip shape,
+    stiffness or push force; see :func:`reshape_wire`). ``tip``: a tip shape of
+    :data:`scenes.guidewire.TIP_SHAPES` (``angled45``, ``angled60``, ``angled90``, ``J``, ...) for that
+    wire, or ``"auto"``: the one :func:`vascsim.navigation.choose_tip` picks for the route.
     """
     import mujoco
 
-    from .harness import REGION_SHEATH, REGION_VESSEL, CollisionMonitor, ContactLog, PenaltyParams
-    from .navigation import DriveParams, Driver, branch_polylines, plan_path, reachable_ends, stabilise_servos
+    import dataclasses
+
+    from .harness import REGION_SHEATH, REGION_VESSEL, CollisionMonitor, ContactLog, PenaltyParams, WireChain
+    from .navigation import (DriveParams, Driver, branch_polylines, choose_tip, plan_path, reachable_ends,
+                             stabilise_servos)
 
     if not isinstance(scene, Scene):
         scene = load_scene(scene, device=device)
@@ -296,11 +345,8 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
     used = "lean" if model is not None else "full"
     if model is None:
         model = copy.deepcopy(scene.model)   # every run starts from the scene as loaded
-    data = mujoco.MjData(model)
-    servo_fix = stabilise_servos(model) if stabilise else {}
-    mon = CollisionMonitor(model, data, scene.query, mode=mode, geometry=geometry,
-                           samples_per_segment=samples_per_segment, penalty=penalty)
-    wire_r, wire_len = mon.chain.radius_mm, mon.chain.length_mm
+    chain = WireChain(model, samples_per_segment=samples_per_segment)
+    wire_r, wire_len = chain.radius_mm, chain.length_mm
     reach = reachable_ends(scene.graph, scene.lumen, inlet_node=scene.inlet_node, wire_radius_mm=wire_r,
                            wire_length_mm=wire_len)
     if target is None:
@@ -312,6 +358,26 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
     plan_cache = {}
     path = plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=target, polylines=polys,
                      cache=plan_cache)
+    tip_used = None
+    if wire is not None or tip is not None:
+        from scenes.guidewire import WireParams, tip_shape, wire_preset
+
+        if wire is None:
+            w = (scene.report or {}).get("wire") or {}
+            names = {f.name for f in dataclasses.fields(WireParams)}
+            try:
+                wire = WireParams(**{k: v for k, v in w.items() if k in names})
+            except TypeError:
+                raise InputError(f"scene {scene.path}: no wire parameters in scene_report.json to reshape the tip of") from None
+        wire = wire_preset(wire)
+        if tip is not None:
+            tip_used = choose_tip(path) if tip == "auto" else str(tip)
+            wire = tip_shape(wire, tip_used)
+        reshape_wire(model, wire)
+    data = mujoco.MjData(model)
+    servo_fix = stabilise_servos(model) if stabilise else {}
+    mon = CollisionMonitor(model, data, scene.query, mode=mode, geometry=geometry,
+                           samples_per_segment=samples_per_segment, penalty=penalty)
     replans = {}
 
     def replan(branch):
@@ -323,7 +389,14 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
                 replans[branch] = None
         return replans[branch]
 
-    drv = Driver(mon, path, drive, seed=seed, replan=replan, graph=scene.graph, polylines=polys)
+    def reroute(avoid):
+        try:
+            return plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=target, polylines=polys,
+                             avoid=avoid)
+        except InputError:
+            return None
+
+    drv = Driver(mon, path, drive, seed=seed, replan=replan, graph=scene.graph, polylines=polys, reroute=reroute)
     log = ContactLog()
     frames_t, frames_p, frames_q = [], [], []
     t0, c0 = time.perf_counter(), time.process_time()
@@ -389,6 +462,7 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
         "tip_travel_mm": round(float(np.linalg.norm(np.diff(tip, axis=0), axis=1).sum()) if len(tip) > 1 else 0.0, 4),
         "retries": int(drv.state.retries),
         "route_switches": int(drv.switches),
+        "recoveries": list(drv.events),
         "steps_per_second": round(n / max(wall, 1e-9), 1),
         "time_per_step_us": {k.removesuffix("_s"): round(v / max(n, 1) * 1e6, 1) for k, v in mon.timing.items()}
         | {"drive_and_log": round((wall - sum(mon.timing.values())) / max(n, 1) * 1e6, 1)},
@@ -399,6 +473,7 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
         "queries": int(mon.queries),
         "points_per_query": int(mon.n_points),
         "point_queries_per_second": round(mon.queries * mon.n_points / max(wall, 1e-9), 1),
+        "tip_shape": tip_used,
         "wire": {"radius_mm": wire_r, "length_mm": round(wire_len, 4), "segments": int(mon.chain.n),
                  "points": int(mon.n_points), "tip_segments": int(drv.n_tip)},
         "timestep_s": float(model.opt.timestep),
