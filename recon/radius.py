@@ -195,6 +195,7 @@ def estimate_radii(graph: VascularGraph, mask: np.ndarray, volume, params: Radiu
     inner = np.concatenate(interior)
     sm, lo = _smoothed_mask(m, volume, p.gradient_sd_mm, P, Rmax + h_max, device=p.device)
     r_ray, D = _ray_radii(P, T, Rmax, sm, lo, volume, p)
+    r_ray = _drop_rays_outside(r_ray, P, D, volume)
     if p.recenter:
         # a circle seen from a point offset by e has ray radii R + e . d_k, so the mean of
         # r_k d_k over evenly spread rays is e / 2
@@ -210,6 +211,7 @@ def estimate_radii(graph: VascularGraph, mask: np.ndarray, volume, params: Radiu
         if np.any(off != 0):
             P = P + off
             r_ray, D = _ray_radii(P, T, Rmax, sm, lo, volume, p)
+            r_ray = _drop_rays_outside(r_ray, P, D, volume)
     with np.errstate(all="ignore"), warnings.catch_warnings():  # nanmedian warns (warnings.warn) on all-NaN rows
         warnings.simplefilter("ignore", RuntimeWarning)
         r_pt = np.nanmedian(np.where(np.isfinite(r_ray), r_ray, np.nan), axis=1)
@@ -298,6 +300,18 @@ def _ray_radii(P, T, Rmax, sm, lo, volume, p):
     if p.blur_correction:
         r = _unblur(r, p.gradient_sd_mm)
     return r, D
+
+
+def _drop_rays_outside(r, P, D, volume):
+    """NaN for the rays whose edge lies outside the scanned box (beyond half a voxel past the
+    border voxels). There the data is the border slice repeated (the smoothed mask is sampled
+    with the nearest value): a vessel cut obliquely by the border looks like a prism, and a
+    section plane through it finds a wall where there is no data."""
+    q = P[:, None, :] + np.where(np.isfinite(r), r, 0.0)[..., None] * D
+    zyx = volume.physical_to_zyx(q.reshape(-1, 3)).reshape(q.shape)
+    n = np.asarray(volume.shape, float)
+    out = np.any((zyx < -0.5) | (zyx > n - 0.5), axis=-1)
+    return np.where(out, np.nan, r)
 
 
 def _ray_radii_numpy(P, T, Rmax, sm, lo, volume, p):
