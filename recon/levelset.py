@@ -104,6 +104,12 @@ class LevelSetParams:
         that a plain threshold keeps is lost. Components that vanish entirely still go. The
         thin-vessel ridges joined afterwards may still close loops (a thin communicating
         vessel does; refusing them lost the phantom's thin tubes between thick ones).
+    keep_loops_mm : float
+        With ``keep_topology``, a loop of the initial region is given back only when the way
+        round it, without the bridge, is at least this long (mm): a threshold of noisy bright
+        tissue has many loops a few voxels round that the evolution rightly opens (a Vascular
+        Model Repository MRA: 10 more graph cycles without this), while a circle of Willis is
+        several centimetres round. Bridges that hold a component together always stay.
     device : str
         ``"auto"``, ``"cpu"`` or ``"cuda[:N]"`` (Warp device).
     """
@@ -126,6 +132,7 @@ class LevelSetParams:
     thin_vessel_sd: float | None = 6.0
     thin_vessel_min_voxels: int = 5
     keep_topology: bool = True
+    keep_loops_mm: float = 15.0
     device: str = "auto"
 
     def __post_init__(self):
@@ -143,6 +150,8 @@ class LevelSetParams:
             raise InputError(f"levelset.reinit_every={self.reinit_every}: expected >= 1")
         if self.thin_vessel_sd is not None and not self.thin_vessel_sd >= 0:
             raise InputError(f"levelset.thin_vessel_sd={self.thin_vessel_sd}: expected >= 0 (noise SDs) or None")
+        if not self.keep_loops_mm >= 0:
+            raise InputError(f"levelset.keep_loops_mm={self.keep_loops_mm}: expected >= 0 (mm)")
         if int(self.thin_vessel_min_voxels) < 1:
             raise InputError(f"levelset.thin_vessel_min_voxels={self.thin_vessel_min_voxels}: expected >= 1")
         for name in ("balloon_weight", "advection_weight", "curvature_weight_mm", "edge_sd_mm"):
@@ -818,7 +827,7 @@ def segment_levelset(image: np.ndarray, spacing_zyx, params: LevelSetParams = Le
         phi = w_phi.numpy()
     topo = {}
     if params.keep_topology:
-        topo = _keep_initial_topology(phi, init_mask, h_min)
+        topo = _keep_initial_topology(phi, init_mask, h, min_loop_mm=float(params.keep_loops_mm))
     thin = {}
     if params.thin_vessel_sd:
         upper = m + sd * math.sqrt(math.log(1.0 / params.balloon_tau))  # eq. (1) is negative above it
@@ -925,7 +934,7 @@ def _euler_gain(cube_bits: int, cells) -> int:
     return 1 - shared
 
 
-def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float) -> dict:
+def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h, *, min_loop_mm: float = 0.0) -> dict:
     """Give ``phi`` (in place) back the loops and components of the initial region that the
     evolution broke, and take out the loops it closed.
 
@@ -946,6 +955,8 @@ def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float)
     from scipy import ndimage as ndi
 
     t0 = time.perf_counter()
+    h = np.asarray(h, float).reshape(3)
+    h_min = float(h.min())
     inside = phi < 0
     lost = init_mask & ~inside
     gained = inside & ~init_mask
@@ -979,6 +990,14 @@ def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float)
         for v in np.argwhere(cand[z - 1:z + 2, y - 1:y + 2, x - 1:x + 2]) + (z - 1, y - 1, x - 1):
             heapq.heappush(heap, (-float(ph[tuple(v)]), int(v[0]), int(v[1]), int(v[2])))
     keep = cand[1:-1, 1:-1, 1:-1].copy()
+    n_short = 0
+    if keep.any() and min_loop_mm > 0:
+        # a bridge that only closes a short loop (noise in bright tissue, a few voxels round)
+        # goes; one that holds a component together, or a long loop, stays
+        drop = _short_loop_bridges(obj[1:-1, 1:-1, 1:-1] & ~keep, keep, h, min_loop_mm)
+        n_short = int(np.count_nonzero(drop))
+        keep &= ~drop
+        obj[1:-1, 1:-1, 1:-1] &= ~drop
     # ---- additions: no new loop
     add = np.pad(gained[box], 1)
     obj &= ~add
@@ -995,8 +1014,39 @@ def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h_min: float)
     if n_out:
         sub[out] = np.maximum(sub[out], half)
     return {"topology_lost_voxels": int(np.count_nonzero(lost)), "topology_bridge_voxels": n_keep,
+            "topology_short_loop_voxels": n_short,
             "topology_gained_voxels": int(np.count_nonzero(gained)), "topology_refused_voxels": n_out,
             "topology_seconds": round(time.perf_counter() - t0, 3)}
+
+
+def _short_loop_bridges(obj: np.ndarray, bridges: np.ndarray, h, min_loop_mm: float) -> np.ndarray:
+    """The bridge components (26-connected) whose object neighbours are joined, without them,
+    by a path through ``obj`` shorter than ``min_loop_mm`` (geodesic, mm): they close a short
+    loop only. Bridges between parts that are apart (another component, a long way round) are
+    not returned."""
+    from scipy import ndimage as ndi
+    from skimage.graph import MCP_Geometric
+
+    st = np.ones((3, 3, 3), bool)
+    lab, n = ndi.label(bridges, structure=st)
+    out = np.zeros_like(bridges)
+    reach = np.ceil(min_loop_mm / h).astype(int) + 2
+    for k, sl in enumerate(ndi.find_objects(lab), start=1):
+        lo = np.maximum([s.start for s in sl] - reach, 0)
+        hi = np.minimum([s.stop for s in sl] + reach, obj.shape)
+        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+        bk = lab[box] == k
+        o = obj[box]
+        touch = ndi.binary_dilation(bk, structure=st) & o
+        groups, ng = ndi.label(touch, structure=st)
+        if ng < 2:
+            continue
+        costs = np.where(o, 1.0, np.inf)
+        mcp = MCP_Geometric(costs, fully_connected=True, sampling=tuple(float(v) for v in h))
+        cum, _ = mcp.find_costs([tuple(int(c) for c in v) for v in np.argwhere(groups == 1)])
+        if all(float(cum[groups == j].min()) < min_loop_mm for j in range(2, ng + 1)):
+            out[box] |= bk            # every part it touches is a short way round from the first
+    return out
 
 
 def _add_without_loops(obj: np.ndarray, add: np.ndarray, order: np.ndarray, *, allow_new: bool) -> None:

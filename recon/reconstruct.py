@@ -209,7 +209,7 @@ class ReconstructParams:
         e = replace(self.enhance, sd_mm=self.enhance.sd_mm * f,
                     contrast=None if self.enhance.contrast is None else self.enhance.contrast / f)
         ls = replace(self.levelset, curvature_weight_mm=self.levelset.curvature_weight_mm * f,
-                     edge_sd_mm=self.levelset.edge_sd_mm * f)
+                     edge_sd_mm=self.levelset.edge_sd_mm * f, keep_loops_mm=self.levelset.keep_loops_mm * f)
         c = self.centerline
         c = replace(c, min_leaf_mm=c.min_leaf_mm * f, max_gap_mm=c.max_gap_mm * f, tangent_mm=c.tangent_mm * f,
                     min_component_mm=c.min_component_mm * f,
