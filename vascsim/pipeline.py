@@ -18,6 +18,7 @@ Stages: :func:`recon.reconstruct` (scan -> graph and smooth surface), :func:`rec
 from __future__ import annotations
 
 import os
+import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from recon.errors import InputError
 
 from .scenario import RunResult, Scene, run_scenario, write_run
 
-__all__ = ["SimScene", "scene_from_graph", "scene_from_scan", "scene_from_built", "navigate", "save_run",
+__all__ = ["SimScene", "load_vessel", "check_vessel_scale", "scene_from_graph", "scene_from_scan", "scene_from_built", "navigate", "save_run",
            "PAPER_VOXEL_MM"]
 
 # headless by default, before MuJoCo's first import fixes its GL backend (MUJOCO_GL=glfw: a window)
@@ -106,16 +107,99 @@ def _graph_of(graph, units: str):
     raise InputError(f"graph={type(graph).__name__}: expected a VascularGraph or a path (.json, .swc, .vtp)")
 
 
+# wider than any blood vessel (an aortic aneurysm is under ~50 mm in radius): a graph with such a
+# radius is in another unit (micrometres read as mm made a metres-wide vessel without a word)
+MAX_RADIUS_MM = 100.0
+
+
+def check_vessel_scale(graph, source, *, folder=False) -> None:
+    """Refuse a graph whose radii are wider than any blood vessel: its lengths are not mm."""
+    from recon.errors import InputError
+
+    bid, r = max(((b.id, float(b.radii.max())) for b in graph.branches.values()), key=lambda x: x[1])
+    if r > MAX_RADIUS_MM:
+        fix = ("its graph.json's 'units' is wrong (e.g. \"um\")" if folder else
+               "a graph file takes --units, e.g. --units um")
+        raise InputError(f"INPUT {source}: branch {bid} has a radius of {r:.4g} mm, wider than any blood vessel "
+                         f"(> {MAX_RADIUS_MM:g} mm): the lengths are not millimetres ({fix})")
+
+
+def load_vessel(path, *, levels=2, units="mm"):
+    """``(graph, VesselSurface, note)`` from a folder written by ``vascsim mesh`` or
+    ``reconstruct`` (its graph.json re-meshed with its parameters for the cross-sections, or its
+    OBJ levels where they differ) or a graph file (``.json``, ``.swc``, ``.vtp`` in ``units``)."""
+    from recon.errors import InputError
+    from recon.graph_io import read_graph
+    from recon.mesh import MeshParams, mesh_graph
+
+    p = Path(path)
+    if p.is_dir():
+        gpath = p / "graph.json"
+        if not gpath.is_file():
+            raise InputError(f"INPUT {p}: folder has no graph.json (expected the output of 'vascsim mesh')")
+        graph = read_graph(gpath)
+        check_vessel_scale(graph, p, folder=True)
+        objs = sorted(p.glob("surface_L*.obj"), key=lambda q: int(q.stem.split("_L")[-1]))
+        lv = int(objs[-1].stem.split("_L")[-1]) if objs else levels
+        params = MeshParams()
+        rep = p / "mesh_report.json"
+        if rep.is_file():
+            try:
+                params = MeshParams.from_dict(_mesh_params(json.loads(rep.read_text())))
+            except (ValueError, KeyError):
+                params = MeshParams()
+        surface = mesh_graph(graph, levels=lv, params=params)
+        note = f"re-meshed {gpath} (levels={lv}) for its cross-sections"
+        base = p / "base.obj"
+        if base.is_file():
+            from recon.polymesh import read_obj
+
+            ref = read_obj(base)
+            same = (ref.n_vertices == surface.levels[0].n_vertices and ref.n_faces == surface.levels[0].n_faces
+                    and bool((abs(ref.vertices - surface.levels[0].vertices) <= 1e-4).all()))
+            if not same:
+                surface = _surface_from_objs(graph, base, objs)
+                note = (f"{base} differs from a re-mesh of graph.json: using the folder's meshes, with "
+                        "cross-sections from the graph centrelines")
+            else:
+                note += f"; matches {base}"
+        return graph, surface, note
+    if not p.is_file():
+        raise InputError(f"INPUT {p}: no such file or folder")
+    graph = read_graph(p, units=units)
+    check_vessel_scale(graph, p)
+    return graph, mesh_graph(graph, levels=levels), f"meshed {p} (levels={levels})"
+
+
+def _mesh_params(report: dict) -> dict:
+    d = report.get("params", {})
+    til = dict(d.get("tiling", {}))
+    sec = til.pop("sections", {})
+    return {"sections": sec, "tiling": til}
+
+
+def _surface_from_objs(graph, base, objs):
+    from recon.mesh import VesselSurface
+    from recon.polymesh import read_obj
+
+    levels = [read_obj(base)] + [read_obj(o) for o in objs]
+    return VesselSurface(graph, levels, [], {}, {"source": "obj files"})
+
+
 def scene_from_graph(graph, *, surface=None, units: str = "mm", levels: int = 2, open_ends: bool = False,
                      mesh_params=None, wire="0.035", scene_params=None, device: str = "cpu",
                      name: str = "scene") -> SimScene:
-    """A skeleton (a :class:`recon.graph.VascularGraph` or a ``.json``/``.swc``/``.vtp`` file in
-    ``units``) to a runtime scene in memory: the smooth surface (unless ``surface`` is given),
-    the proxies and MuJoCo model (:func:`scenes.assemble_scene`), the distance query."""
+    """A skeleton (a :class:`recon.graph.VascularGraph`, a ``.json``/``.swc``/``.vtp`` file in
+    ``units`` or a folder of ``vascsim mesh``) to a runtime scene in memory: the smooth surface
+    (unless ``surface`` is given), the proxies and MuJoCo model (:func:`scenes.assemble_scene`),
+    the distance query."""
     from recon.mesh import MeshParams, mesh_graph
     from scenes import SceneParams, assemble_scene
 
+    if isinstance(graph, (str, Path)) and Path(graph).is_dir() and surface is None:
+        graph, surface, _ = load_vessel(graph, levels=levels, units=units)
     g = _graph_of(graph, units).copy().validate()
+    check_vessel_scale(g, getattr(graph, "source", None) or "graph")
     if surface is None:
         surface = mesh_graph(g, levels=levels, open_ends=open_ends, params=mesh_params or MeshParams())
     built = assemble_scene(g, surface, wire=wire, params=scene_params or SceneParams(), name=name)

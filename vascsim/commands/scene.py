@@ -29,88 +29,13 @@ def add_arguments(p):
     p.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
 
 
-# wider than any blood vessel (an aortic aneurysm is under ~50 mm in radius): a graph with such a
-# radius is in another unit (micrometres read as mm made a metres-wide vessel without a word)
-MAX_RADIUS_MM = 100.0
-
-
-def _check_scale(graph, source, *, folder=False):
-    from recon.errors import InputError
-
-    bid, r = max(((b.id, float(b.radii.max())) for b in graph.branches.values()), key=lambda x: x[1])
-    if r > MAX_RADIUS_MM:
-        fix = ("its graph.json's 'units' is wrong (e.g. \"um\")" if folder else
-               "a graph file takes --units, e.g. --units um")
-        raise InputError(f"INPUT {source}: branch {bid} has a radius of {r:.4g} mm, wider than any blood vessel "
-                         f"(> {MAX_RADIUS_MM:g} mm): the lengths are not millimetres ({fix})")
-
-
-def load_vessel(path, *, levels=2, units="mm"):
-    """(graph, VesselSurface, note) from a mesh/reconstruct folder or a graph file."""
-    from recon.errors import InputError
-    from recon.graph_io import read_graph
-    from recon.mesh import MeshParams, mesh_graph
-
-    p = Path(path)
-    if p.is_dir():
-        gpath = p / "graph.json"
-        if not gpath.is_file():
-            raise InputError(f"INPUT {p}: folder has no graph.json (expected the output of 'vascsim mesh')")
-        graph = read_graph(gpath)
-        _check_scale(graph, p, folder=True)
-        objs = sorted(p.glob("surface_L*.obj"), key=lambda q: int(q.stem.split("_L")[-1]))
-        lv = int(objs[-1].stem.split("_L")[-1]) if objs else levels
-        params = MeshParams()
-        rep = p / "mesh_report.json"
-        if rep.is_file():
-            try:
-                params = MeshParams.from_dict(_mesh_params(json.loads(rep.read_text())))
-            except (ValueError, KeyError):
-                params = MeshParams()
-        surface = mesh_graph(graph, levels=lv, params=params)
-        note = f"re-meshed {gpath} (levels={lv}) for its cross-sections"
-        base = p / "base.obj"
-        if base.is_file():
-            from recon.polymesh import read_obj
-
-            ref = read_obj(base)
-            same = (ref.n_vertices == surface.levels[0].n_vertices and ref.n_faces == surface.levels[0].n_faces
-                    and bool((abs(ref.vertices - surface.levels[0].vertices) <= 1e-4).all()))
-            if not same:
-                surface = _surface_from_objs(graph, base, objs)
-                note = (f"{base} differs from a re-mesh of graph.json: using the folder's meshes, with "
-                        "cross-sections from the graph centrelines")
-            else:
-                note += f"; matches {base}"
-        return graph, surface, note
-    if not p.is_file():
-        raise InputError(f"INPUT {p}: no such file or folder")
-    graph = read_graph(p, units=units)
-    _check_scale(graph, p)
-    return graph, mesh_graph(graph, levels=levels), f"meshed {p} (levels={levels})"
-
-
-def _mesh_params(report: dict) -> dict:
-    d = report.get("params", {})
-    til = dict(d.get("tiling", {}))
-    sec = til.pop("sections", {})
-    return {"sections": sec, "tiling": til}
-
-
-def _surface_from_objs(graph, base, objs):
-    from recon.mesh import VesselSurface
-    from recon.polymesh import read_obj
-
-    levels = [read_obj(base)] + [read_obj(o) for o in objs]
-    return VesselSurface(graph, levels, [], {}, {"source": "obj files"})
-
-
 def run(args) -> int:
     from recon.errors import InputError
-    from scenes.build import FORMATS, SceneParams, build_scene
+    from scenes.build import FORMATS, SceneParams, assemble_scene
     from scenes.proxies import ProxyParams
 
     from .._outdir import staged_output_dir
+    from ..pipeline import load_vessel
 
     formats = [f.strip().lower() for f in args.formats.split(",") if f.strip()]
     bad = [f for f in formats if f not in FORMATS]
@@ -129,9 +54,10 @@ def run(args) -> int:
     # --out is refused (not empty, a file) before the input is read and meshed
     with staged_output_dir(args.out, force=args.force) as tmp:
         graph, surface, note = load_vessel(args.input, levels=args.levels, units=args.units)
-        rep = build_scene(graph, surface, tmp, formats=formats, wire=wire, params=params)
-        rep["input"] = {"path": str(args.input), "note": note}
-        (Path(tmp) / "scene_report.json").write_text(json.dumps(rep, indent=1, default=str), encoding="utf-8")
+        scene = assemble_scene(graph, surface, wire=wire, params=params, name=Path(args.out).name or "scene",
+                               push_check="mjcf" in formats or "png" in formats)
+        scene.report["input"] = {"path": str(args.input), "note": note}
+        rep = scene.write(tmp, formats=formats)
     w = rep["walls"]
     summary = {"out": args.out, "files": rep["files"], "lumen_proxies": rep["lumen"]["count"],
                "wall_proxies": w["count"], "gap_max_mm": w.get("gap_max_mm"),
