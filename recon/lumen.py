@@ -27,7 +27,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["RoundCones", "lumen_from_swc", "lumen_from_graph", "round_cone_sdf", "lumen_sdf",
+__all__ = ["RoundCones", "lumen_from_swc", "lumen_from_graph", "round_cone_sdf", "round_cone_sdf_grad",
+           "lumen_sdf", "nearest_cones",
            "sample_lumen_boundary", "lumen_parts", "lumen_accuracy", "tube_kappa1_rms"]
 
 
@@ -126,6 +127,81 @@ def round_cone_sdf(points, p0, p1, r0, r1) -> np.ndarray:
         side = xa * s + ya * c - ra[ok]
         out[ok] = np.where(k < 0.0, da[ok], np.where(k > L[ok] * c, db[ok], side))
     return out
+
+
+def round_cone_sdf_grad(points, p0, p1, r0, r1) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`round_cone_sdf` and its gradient (the unit outward normal of the cone's boundary at
+    the nearest point; ``points - d * grad`` is that point), ``(n,)`` and ``(n, 3)``."""
+    x = np.asarray(points, float)
+    a, b = np.asarray(p0, float), np.asarray(p1, float)
+    ra, rb = np.asarray(r0, float), np.asarray(r1, float)
+
+    def unit(v):
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        return v / np.maximum(n, 1e-300), n[:, 0]
+
+    ga, na = unit(x - a)
+    gb, nb = unit(x - b)
+    da, db = na - ra, nb - rb
+    use_b = db < da
+    d = np.where(use_b, db, da)
+    g = np.where(use_b[:, None], gb, ga)
+    ab = b - a
+    L = np.linalg.norm(ab, axis=1)
+    ok = L > np.abs(ra - rb)
+    if np.any(ok):
+        u = ab[ok] / L[ok, None]
+        w = x[ok] - a[ok]
+        xa = np.einsum("ij,ij->i", w, u)
+        radial, ya = unit(w - xa[:, None] * u)
+        s = (ra[ok] - rb[ok]) / L[ok]
+        c = np.sqrt(np.maximum(1.0 - s * s, 0.0))
+        k = xa * c - ya * s
+        side = xa * s + ya * c - ra[ok]
+        gs = s[:, None] * u + c[:, None] * radial
+        before, after = k < 0.0, k > L[ok] * c
+        dd = np.where(before, da[ok], np.where(after, db[ok], side))
+        gg = np.where(before[:, None], ga[ok], np.where(after[:, None], gb[ok], gs))
+        d[ok], g[ok] = dd, gg
+    return d, g
+
+
+def nearest_cones(points, lumen: RoundCones, *, k: int = 8, allowed=None):
+    """For each point, the cone of least signed distance among the ``k`` with the nearest axis
+    midpoints (the union's distance wherever its nearest cone is among them), optionally only
+    among cones that ``allowed(point index (m,), cone index (m,)) -> (m,) bool`` accepts.
+
+    Returns ``(d (m,), grad (m, 3), cone (m,) int64)``; a point with no allowed cone gets
+    ``d = inf`` and ``cone = -1``.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    mid, _ = _extents(lumen)
+    k = int(min(k, len(lumen)))
+    _, j = cKDTree(mid).query(pts, k=k)
+    j = j.reshape(len(pts), k)
+    ii = np.repeat(np.arange(len(pts)), k)
+    jj = j.ravel()
+    if allowed is not None:
+        keep = allowed(ii, jj)
+        ii, jj = ii[keep], jj[keep]
+    d = np.full(len(pts) * k, np.inf)
+    slot = ii * k + (np.arange(len(ii)) - np.searchsorted(ii, ii))   # position among the point's cones
+    d[slot] = round_cone_sdf(pts[ii], lumen.p0[jj], lumen.p1[jj], lumen.r0[jj], lumen.r1[jj])
+    cone_at = np.full(len(pts) * k, -1, np.int64)
+    cone_at[slot] = jj
+    d = d.reshape(len(pts), k)
+    best = np.argmin(d, axis=1)
+    rows = np.arange(len(pts))
+    dist = d[rows, best]
+    cone = np.where(np.isfinite(dist), cone_at.reshape(len(pts), k)[rows, best], -1)
+    grad = np.zeros((len(pts), 3))
+    has = cone >= 0
+    if np.any(has):
+        c = cone[has]
+        dist[has], grad[has] = round_cone_sdf_grad(pts[has], lumen.p0[c], lumen.p1[c], lumen.r0[c], lumen.r1[c])
+    return dist, grad, cone
 
 
 def _extents(lumen: RoundCones):

@@ -20,26 +20,59 @@ from .graph import VascularGraph
 from .sections import SectionParams
 from .tiling import TilingParams, tile_graph
 
-__all__ = ["MeshParams", "VesselSurface", "mesh_graph", "write_mesh_outputs", "mesh_report_level"]
+__all__ = ["MeshParams", "FitParams", "VesselSurface", "mesh_graph", "write_mesh_outputs", "mesh_report_level"]
+
+
+@dataclass(frozen=True)
+class FitParams:
+    """Fitting the subdivided surface to the traced lumen (the union of round cones between
+    consecutive samples of each branch, :mod:`recon.lumen`).
+
+    The tiled base mesh is a design: square sections on a smoothed centreline, convex joint
+    patches. Its vertices are then chosen so that the final level best fits the lumen, in the
+    least-squares sense: ``min |W^(1/2) (S V - P)|^2 + lambda |V - V_tiled|^2`` with ``S`` the
+    product of the Catmull-Clark operators, ``P`` the nearest lumen points of the current final
+    vertices (each vertex against the cones of its own branch, or of its joint's branches, so a
+    vessel is never pulled onto its neighbour) and ``lambda`` = ``weight`` times the mean
+    diagonal of ``S^T S``. The topology (and so every check) is that of the tiling.
+
+    enabled : fit at all.
+    weight : pull toward the tiled base mesh (smoothness; 0 = none).
+    iterations : fits, each from the nearest points of the previous one.
+    max_move_radii : a target farther than this many local radii from its vertex is not used
+        (a vertex far from its own vessel's lumen is the tiling's, not the lumen's, business).
+    max_rows_per_vertex : at most this many final-level vertices per base vertex enter the fit
+        (a regular subset; they are many more than the unknowns either way).
+    """
+
+    enabled: bool = True
+    weight: float = 0.1
+    iterations: int = 1
+    max_move_radii: float = 1.0
+    max_rows_per_vertex: int = 4
 
 
 @dataclass(frozen=True)
 class MeshParams:
-    """All parameters of graph-to-surface meshing (defaults: see :class:`TilingParams`)."""
+    """All parameters of graph-to-surface meshing (defaults: see :class:`TilingParams`,
+    :class:`FitParams`)."""
 
     tiling: TilingParams = field(default_factory=TilingParams)
+    fit: FitParams = field(default_factory=FitParams)
 
     @classmethod
     def from_dict(cls, d: dict) -> "MeshParams":
-        """From ``{"sections": {...}, "tiling": {...}}`` (e.g. a TOML table); unknown keys raise."""
+        """From ``{"sections": {...}, "tiling": {...}, "fit": {...}}`` (e.g. a TOML table);
+        unknown keys raise."""
         d = dict(d or {})
         sec = _dc_from(SectionParams, d.pop("sections", {}), "mesh.sections")
         til = d.pop("tiling", {})
         if not isinstance(til, dict):
             raise InputError(f"[mesh.tiling] parameters: expected a table of parameters, got {til!r}")
+        fit = _dc_from(FitParams, d.pop("fit", {}), "mesh.fit")
         if d:
-            raise InputError(f"[mesh] parameters: unknown keys {sorted(d)}; expected 'sections', 'tiling'")
-        return cls(tiling=_dc_from(TilingParams, {**til, "sections": sec}, "mesh.tiling"))
+            raise InputError(f"[mesh] parameters: unknown keys {sorted(d)}; expected 'sections', 'tiling', 'fit'")
+        return cls(tiling=_dc_from(TilingParams, {**til, "sections": sec}, "mesh.tiling"), fit=fit)
 
     @classmethod
     def from_toml(cls, path) -> "MeshParams":
@@ -198,6 +231,11 @@ def mesh_graph(graph: VascularGraph, *, levels: int = 2, open_ends: bool = False
         meshes.append(refined)
         ops.append(S)
         t_sub.append(time.perf_counter() - t1)
+    t_fit = None
+    if params.fit.enabled:
+        t1 = time.perf_counter()
+        fit_info = fit_to_lumen(g, meshes, ops, params.fit, fixed_boundary=open_ends)
+        t_fit = time.perf_counter() - t1
     report = {
         "graph": g.summary(),
         "levels": levels,
@@ -207,6 +245,9 @@ def mesh_graph(graph: VascularGraph, *, levels: int = 2, open_ends: bool = False
         "seconds": {"base_mesh": round(t_tile, 4), **{f"subdivide_L{k + 1}": round(t, 4)
                                                         for k, t in enumerate(t_sub)}},
     }
+    if t_fit is not None:
+        report["fit"] = fit_info
+        report["seconds"]["fit_to_lumen"] = round(t_fit, 4)
     if check:
         t2 = time.perf_counter()
         report["per_level"] = {f"L{k}": mesh_report_level(m) for k, m in enumerate(meshes)}
@@ -226,6 +267,100 @@ def mesh_graph(graph: VascularGraph, *, levels: int = 2, open_ends: bool = False
                 + f", genus {_short_list(got)} (total {sum(got)}) vs graph cycles {_short_list(expect)} "
                 f"(total {sum(expect)}) over {len(expect)} components")
     return VesselSurface(g, meshes, ops, bm.sections, report)
+
+
+def _graph_cones(g: VascularGraph):
+    """The round cones of every branch's consecutive samples and the branch of each."""
+    from .lumen import RoundCones
+
+    bs = list(g.branches.values())
+    e = np.zeros((0, 3))
+    cones = RoundCones(np.concatenate([b.points[:-1] for b in bs]), np.concatenate([b.points[1:] for b in bs]),
+                       np.concatenate([b.radii[:-1] for b in bs]), np.concatenate([b.radii[1:] for b in bs]), e, e)
+    return cones, np.concatenate([np.full(len(b.points) - 1, b.id, np.int64) for b in bs])
+
+
+def _vertex_provenance(mesh):
+    """(branch, node) of each vertex from its faces (-1 where none): a tube face's branch, a
+    joint patch's node."""
+    counts, idx = mesh.counts, mesh.indices
+    face = np.repeat(np.arange(len(counts)), counts)
+    vb = np.full(mesh.n_vertices, -1, np.int64)
+    vn = np.full(mesh.n_vertices, -1, np.int64)
+    fb, fn = mesh.face_branch[face], mesh.face_node[face]
+    m = fb >= 0
+    vb[idx[m]] = fb[m]
+    m = fn >= 0
+    vn[idx[m]] = fn[m]
+    return vb, vn
+
+
+def fit_to_lumen(g: VascularGraph, meshes: list, ops: list, params: FitParams, *,
+                 fixed_boundary: bool = False) -> dict:
+    """Refit the base mesh ``meshes[0]`` so that the final level fits the lumen of ``g`` (see
+    :class:`FitParams`); every level is recomputed in place from the new base (``ops``), so
+    ``levels[k].vertices == ops[k-1] @ levels[k-1].vertices`` still holds. With
+    ``fixed_boundary`` the base mesh's boundary vertices (open ends) stay where they are.
+    Returns a dict of counts and the RMS base-vertex move (mm)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    from .lumen import nearest_cones
+
+    V0 = meshes[0].vertices.copy()
+    n0 = len(V0)
+    S = sp.identity(n0, format="csr")
+    for op in ops:
+        S = (op @ S).tocsr()
+    n = S.shape[0]
+    step = max(1, int(np.ceil(n / max(params.max_rows_per_vertex * n0, 1))))
+    rows = np.arange(0, n, step)
+    Sr = S[rows]
+    cones, cone_branch = _graph_cones(g)
+    vb, vn = _vertex_provenance(meshes[-1])
+    vb, vn = vb[rows], vn[rows]
+    inc = g.incidence()
+    nb = max(int(cone_branch.max()), 0) + 1
+    joint_keys = np.unique(np.array([nid * nb + bid for nid, lst in inc.items() for bid, _ in lst], np.int64))
+
+    def allowed(ii, jj):
+        cb = cone_branch[jj]
+        ok = (cb == vb[ii]) | ((vb[ii] < 0) & (vn[ii] < 0))
+        at = vn[ii] >= 0
+        if np.any(at):
+            key = vn[ii][at] * nb + cb[at]
+            ok[at] |= np.isin(key, joint_keys)
+        return ok
+
+    StS = (Sr.T @ Sr).tocsc()
+    lam = params.weight * float(StS.diagonal().mean())
+    reg = np.full(n0, lam)
+    if fixed_boundary:
+        # boundary vertices (open ends): those on an edge of one face only
+        counts, idx = meshes[0].counts, meshes[0].indices
+        st = np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        pos = np.arange(len(idx))
+        nxt = idx[st + (pos - st + 1) % np.repeat(counts, counts)]
+        key, cnt = np.unique(np.minimum(idx, nxt) * n0 + np.maximum(idx, nxt), return_counts=True)
+        one = key[cnt == 1]
+        reg[np.unique(np.concatenate([one // n0, one % n0]))] = 1e6 * max(lam, 1.0)
+    A = (StS + sp.diags(np.maximum(reg, 1e-12 * max(lam, 1e-12)))).tocsc()
+    V = V0.copy()
+    used = 0
+    lu = splu(A)
+    for _ in range(params.iterations):
+        X = Sr @ V
+        d, grad, cone = nearest_cones(X, cones, allowed=allowed)
+        rloc = np.maximum(cones.r0, cones.r1)[np.maximum(cone, 0)]
+        ok = np.isfinite(d) & (np.abs(d) <= params.max_move_radii * rloc)
+        used = int(ok.sum())
+        target = X - np.where(ok, d, 0.0)[:, None] * grad
+        # rows without a target pull toward where they are (a zero residual at the current fit)
+        V = lu.solve(Sr.T @ target + reg[:, None] * V0)
+    for k in range(len(meshes)):
+        meshes[k] = meshes[k].with_vertices(V if k == 0 else ops[k - 1] @ meshes[k - 1].vertices)
+    return {"rows": int(len(rows)), "rows_with_target": used, "weight": params.weight,
+            "base_move_rms_mm": float(np.sqrt(np.mean(np.sum((V - V0) ** 2, axis=1))))}
 
 
 def _component_cycles(g: VascularGraph) -> list[int]:

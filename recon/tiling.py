@@ -103,6 +103,16 @@ class TilingParams:
     side_max_ratio : largest side / through-vessel radius ratio that gets a window.
     side_min_angle_deg : smallest angle between a window's side branch and the
         through-going vessel.
+    fit_to_lumen : refit each inner cross-section of a tube to the union of round cones of its
+        own raw centerline samples (the traced lumen): in the section's plane, the circle
+        through the lumen's boundary along 8 rays (least squares) gives the section's centre
+        and radius. The smoothing and bend limiting that keep the sweep from folding pull a
+        tight bend's centreline inward by several radii (a carotid siphon traced with 40-130
+        degree turns between samples 1.3-4 mm apart at r 2 mm: 4.9 mm); the section planes stay
+        those of the smoothed curve, so the refit moves centres within their planes only.
+    fit_max_shift_radii : the refit moves a centre by at most this many radii (a bend limited
+        to ``min_bend_radii`` = 1.5 radii stays fold-free for a shift of 0.5 radii) and scales
+        a radius by 1/1.5 to 1.5 at most.
     """
 
     sections: SectionParams = field(default_factory=SectionParams)
@@ -119,6 +129,8 @@ class TilingParams:
     window_inset: float = 1.3
     side_max_ratio: float = 0.6
     side_min_angle_deg: float = 25.0
+    fit_to_lumen: bool = False
+    fit_max_shift_radii: float = 0.5
 
 
 @dataclass
@@ -900,11 +912,20 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
             raise _WindowRetry(win_side[ci], "side too short")
         ch.x = x
         ch.centers = ch.curve.position(x)
-        if params.interpolate_centers:
-            ch.centers = _interpolating_controls(ch.centers, closed=ch.closed, radii=ch.curve.radius(x))
         ch.radii = ch.curve.radius(x)
         t = ch.curve.tangent(x)
         ch.tangents = t
+        if params.fit_to_lumen and len(x) > 2:
+            fixed = np.zeros(len(x), bool)
+            if not ch.closed:
+                fixed[0] = fixed[-1] = True
+            for g in win.values():
+                if g["trunk"] == ci:
+                    fixed |= np.abs(x - g["s"]) <= 2.0 * g["half"]
+            ch.centers, ch.radii = _fit_sections_to_lumen(graph, ch, ch.centers, ch.radii, t, fixed,
+                                                          params.fit_max_shift_radii)
+        if params.interpolate_centers:
+            ch.centers = _interpolating_controls(ch.centers, closed=ch.closed, radii=ch.radii)
     info["broyden_converged"] = int(sum(conv))
     info["broyden_runs"] = len(conv)
     # ----------------------------------------------------------------- frames (TileTree order)
@@ -1192,6 +1213,105 @@ def _add_round_caps(ch: _Chain, at_start: bool, at_end: bool, rings) -> None:
             ch.x = np.concatenate([ch.x, add_x])
             ch.tangents = np.vstack([ch.tangents, np.tile(t, (n, 1))])
             ch.ups = np.vstack([ch.ups, np.tile(u, (n, 1))])
+
+
+def _chain_cones(graph: VascularGraph, ch: _Chain):
+    """The round cones between consecutive raw samples of a chain's branches."""
+    from .lumen import RoundCones
+
+    p0, p1, r0, r1 = [], [], [], []
+    for pc in ch.pieces:
+        b = graph.branches[pc.branch]
+        p0.append(b.points[:-1])
+        p1.append(b.points[1:])
+        r0.append(b.radii[:-1])
+        r1.append(b.radii[1:])
+    e = np.zeros((0, 3))
+    return RoundCones(np.concatenate(p0), np.concatenate(p1), np.concatenate(r0), np.concatenate(r1), e, e)
+
+
+def _fit_sections_to_lumen(graph, ch, centers, radii, tangents, fixed, max_shift, n_rays: int = 8,
+                           iters: int = 24, max_out: float = 2.0, ray_cap: float = 4.0):
+    """Centres and radii of a chain's cross-sections refitted, in their planes, to the union of
+    round cones of the chain's own raw samples (see ``TilingParams.fit_to_lumen``).
+
+    Along ``n_rays`` rays in each section's plane the boundary is found by sphere tracing from
+    the centre (the union's signed distance never exceeds the depth, so no step crosses the
+    boundary; a ray is stopped at 2.5 radii); the algebraic least-squares circle through the
+    hits (exact for a circle) gives the new centre and radius, the shift capped at
+    ``max_shift`` radii and the radius ratio at 1.5 either way. A section whose centre lies
+    outside the union, ``fixed`` ones (joints, windows, chain ends) and ones whose fit is
+    degenerate are left as they are.
+    """
+    from .lumen import lumen_sdf
+    from .sections import perpendicular
+
+    cones = _chain_cones(graph, ch)
+    c = np.asarray(centers, float)
+    r = np.asarray(radii, float)
+    t = np.asarray(tangents, float)
+    free = np.nonzero(~fixed)[0]
+    if not len(free):
+        return c, r
+    inside = lumen_sdf(c[free], cones) < 0
+    free = free[inside]
+    if not len(free):
+        return c, r
+    e1 = np.array([perpendicular(v) for v in t[free]])
+    e2 = np.cross(t[free], e1)
+    th = 2 * np.pi * np.arange(n_rays) / n_rays
+    d = np.cos(th)[None, :, None] * e1[:, None, :] + np.sin(th)[None, :, None] * e2[:, None, :]  # (m, k, 3)
+    m = len(free)
+    dist = np.zeros((m, n_rays))
+    cap = ray_cap * r[free][:, None] * np.ones((1, n_rays))
+    active = np.ones((m, n_rays), bool)
+    tol = 1e-3 * r[free][:, None]
+    for _ in range(iters):
+        ii, kk = np.nonzero(active)
+        if not len(ii):
+            break
+        q = c[free][ii] + dist[ii, kk][:, None] * d[ii, kk]
+        f = lumen_sdf(q, cones, k=8)
+        step = np.maximum(-f, 0.0)
+        dist[ii, kk] = np.minimum(dist[ii, kk] + np.maximum(step, 0.0), cap[ii, kk])
+        done = (step <= tol[ii, 0]) | (dist[ii, kk] >= cap[ii, kk])
+        active[ii[done], kk[done]] = False
+    # hits in plane coordinates; Kasa fit x^2 + y^2 + a x + b y + g = 0
+    hx, hy = dist * np.cos(th)[None, :], dist * np.sin(th)[None, :]
+    A = np.stack([hx, hy, np.ones_like(hx)], axis=2)                     # (m, k, 3)
+    rhs = -(hx ** 2 + hy ** 2)
+    AtA = np.einsum("mki,mkj->mij", A, A)
+    Atb = np.einsum("mki,mk->mi", A, rhs)
+    ok = np.abs(np.linalg.det(AtA)) > 1e-12 * np.maximum(r[free], 1e-9) ** 4
+    sol = np.zeros((m, 3))
+    sol[ok] = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
+    cx, cy = -0.5 * sol[:, 0], -0.5 * sol[:, 1]
+    rr = np.sqrt(np.maximum(cx ** 2 + cy ** 2 - sol[:, 2], 0.0))
+    r0 = r[free]
+    ok &= np.isfinite(rr) & (rr > 0) & ~np.any(dist >= cap, axis=1)
+    rr = np.clip(rr, r0 / 1.5, r0 * 1.5)
+    delta = cx[:, None] * e1 + cy[:, None] * e2
+    # toward the centre of curvature a shift brings the section planes' crossing line into the
+    # tube (a fold): at most max_shift radii and never closer than 1.1 new radii to that line;
+    # away from it (a corner cut by the smoothing) up to max_out radii
+    kv = ch.curve.tangent(ch.x[free] + r0) - ch.curve.tangent(ch.x[free] - r0) if ch.x is not None else None
+    if kv is not None and len(kv) == m:
+        kv = kv / (2.0 * r0[:, None])
+        kn = np.linalg.norm(kv, axis=1)
+        nrm = kv / np.maximum(kn, 1e-300)[:, None]
+        bend = np.where(kn > 1e-12, 1.0 / np.maximum(kn, 1e-300), np.inf)
+        inward = np.einsum("ij,ij->i", delta, nrm)
+        lim_in = np.clip(bend - 1.1 * rr, 0.0, max_shift * r0)
+        over = np.maximum(inward - lim_in, 0.0)
+        delta = delta - over[:, None] * nrm
+    n_d = np.linalg.norm(delta, axis=1)
+    f = np.where(n_d > max_out * r0, max_out * r0 / np.maximum(n_d, 1e-300), 1.0)
+    delta = delta * f[:, None]
+    c, r = c.copy(), r.copy()
+    sel = free[ok]
+    c[sel] = c[sel] + delta[ok]
+    r[sel] = rr[ok]
+    return c, r
 
 
 def _interpolating_controls(c: np.ndarray, *, closed: bool, radii=None, max_shift_radii: float = 0.3) -> np.ndarray:
