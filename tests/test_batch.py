@@ -298,7 +298,7 @@ def test_resume_skips_complete_cases_and_redoes_half_written_ones(resumed_batch)
     # the half-written ones were redone and their temporary folders are gone
     for c in b["half"]:
         assert rows[c]["action"] == "ran", c
-        assert rows[c]["status"] in (("error",) if c in ("broken", "missing", "hungry") else ("ok", "partial")), c
+        assert rows[c]["status"] == ("error" if c in ("broken", "missing", "hungry") else "ok"), c
         assert json.loads((out / c / "status.json").read_text())["removed_stale"], c
     assert not list(out.glob(".*.partial"))
     assert b["doc"]["skipped_complete"] == len([c for c in kept if rows[c]["status"] != "error"])
@@ -326,23 +326,19 @@ def test_failures_are_recorded_and_the_others_finish(resumed_batch):
     assert len(good) == 7
     for c in good:
         r = rows[c]
-        assert r["status"] in ("ok", "partial"), (c, r["error"], (out / c / "error.txt").read_text()[-3000:]
+        assert r["status"] == "ok", (c, r["error"], (out / c / "error.txt").read_text()[-3000:]
                                                   if (out / c / "error.txt").is_file() else None)
         assert r["watertight"] is True and r["manifold"] is True and r["genus_match"] is True, c
         assert r["stage_mesh"] == "ok" and r["stage_scene"].startswith("ok"), c
         assert r["lumen_proxies"] > 0 and r["wall_proxies"] > 0, c
         assert r["seconds"] > 0 and r["peak_mb"] > 0 and r["cpu_seconds"] > 0, c
-        if r["status"] == "partial":  # only when a stage's code is missing
-            assert "skipped: stage not available" in r["stage_harness"], c
     assert rows["ring"]["genus"] == 1 and rows["y"]["genus"] == 0
     # the harness check ran where there is a wire and was left out where the vessel has no open end
     for c in ("y", "tube_v000"):
-        if rows[c]["status"] == "ok":
-            assert rows[c]["stage_harness"] == "ok" and 1 <= rows[c]["harness_steps"] <= 30, c
-            assert rows[c]["harness_escaped"] is False and isinstance(rows[c]["harness_reached"], bool), c
-            assert (out / c / "harness" / "summary.json").is_file()
-    assert rows["ring"]["stage_harness"].startswith("skipped: the scene has no guidewire") or \
-        rows["ring"]["status"] == "partial"
+        assert rows[c]["stage_harness"] == "ok" and 1 <= rows[c]["harness_steps"] <= 30, c
+        assert rows[c]["harness_escaped"] is False and isinstance(rows[c]["harness_reached"], bool), c
+        assert (out / c / "harness" / "summary.json").is_file()
+    assert rows["ring"]["stage_harness"].startswith("skipped: the scene has no guidewire")
     assert rows["yv_v000"]["stage_harness"] == "skipped: not requested"
     assert rows["tube_v000"]["stage_reconstruct"] == "ok" and rows["tube_v000"]["topology_match"] is True
     status = json.loads((out / "tube_v000" / "status.json").read_text())

@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.workers.split(",") if s.strip()]
 
-    from vascsim.batch import read_manifest, stage_available
+    from vascsim.batch import read_manifest
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_batch."))
     try:
@@ -128,8 +128,7 @@ def main(argv=None) -> int:
             r["speedup_vs_1"] = t1 / r["seconds"]
             r["efficiency"] = t1 / (r["workers"] * r["seconds"])
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    stages = ",".join(s for s in ("mesh", "scene", "harness") if stage_available(s)
-                      and not (s == "harness" and args.no_harness))
+    stages = ",".join(s for s in ("mesh", "scene", "harness") if not (s == "harness" and args.no_harness))
     print(f"vascsim batch throughput: {len(cases)} cases (variants of demo network + Y junction), levels="
           f"{args.levels}, stages mesh+scene(mjcf, push {args.push_steps} steps)"
           f"{f'+harness ({args.harness_steps} steps)' if 'harness' in stages else ''}; {cpus} CPUs; load average "

@@ -6,9 +6,8 @@ reproducible from its seed. Every case runs its stages, called by name,
 
 ``load`` -> ``variant`` -> ``reconstruct`` (volumes) -> ``mesh`` -> ``scene`` -> ``harness``
 
-into ``DIR/<case>/``. A stage whose code is not importable is recorded as
-``"skipped: stage not available (...)"`` and the case still counts as done (status
-``partial``); a later rerun redoes such a case once the stage is importable.
+into ``DIR/<case>/``. The stages are the library's own (:mod:`vascsim.pipeline`): the scene is
+assembled in memory and its harness run drives that same in-memory scene.
 
 The engine is ``dask.distributed``: a ``LocalCluster`` on this machine by default
 (``workers`` processes of one thread each, ``memory_limit`` each), or an existing
@@ -29,8 +28,7 @@ Reliability
   and SHA-256, the case parameters' hash and the input's fingerprint. A rerun skips a case
   only when all of that still matches (checked, not assumed), and redoes a half-written,
   corrupted, changed or failed one. ``force=True`` redoes everything.
-* ``DIR/batch.json`` and ``DIR/batch.csv``: per case status (``ok``; ``partial`` when a
-  stage's code was missing; ``error``), what the run did (``ran``, ``skipped: complete``),
+* ``DIR/batch.json`` and ``DIR/batch.csv``: per case status (``ok`` or ``error``), what the run did (``ran``, ``skipped: complete``),
   wall and CPU seconds, peak memory (the resident peak of the process that ran the case,
   the worker's own few hundred MB included) and the quality figures (watertight, manifold,
   genus and whether it matches the graph's cycles, topology against a truth graph, proxy
@@ -72,7 +70,6 @@ import contextlib
 import csv
 import gc
 import hashlib
-import importlib
 import io
 import json
 import os
@@ -90,8 +87,7 @@ from pathlib import Path
 from recon.errors import InputError
 from recon.variants import VariantSpec
 
-__all__ = ["CaseSpec", "STAGES", "PIPELINE_STAGES", "SUMMARY_COLUMNS", "read_manifest", "stage_function",
-           "stage_available", "case_complete", "run_case", "run_batch", "local_cluster", "CLUSTER_CONFIG",
+__all__ = ["CaseSpec", "STAGES", "PIPELINE_STAGES", "SUMMARY_COLUMNS", "read_manifest", "case_complete", "run_case", "run_batch", "local_cluster", "CLUSTER_CONFIG",
            "parse_memory", "DEFAULT_HARNESS_STEPS"]
 
 #: Every stage of a case, in order; ``load`` and ``variant`` always run.
@@ -99,15 +95,6 @@ STAGES = ("load", "variant", "reconstruct", "mesh", "scene", "harness")
 #: Stages a manifest row may choose (``stages`` column).
 PIPELINE_STAGES = ("reconstruct", "mesh", "scene", "harness")
 
-# stage name -> (module, attribute) that must import for the stage to be available
-_STAGE_CODE = {
-    "load": ("recon.graph_io", "read_graph"),
-    "variant": ("recon.variants", "random_variant"),
-    "reconstruct": ("recon.reconstruct", "reconstruct"),
-    "mesh": ("recon.mesh", "mesh_graph"),
-    "scene": ("scenes.build", "build_scene"),
-    "harness": ("vascsim.scenario", "run_scenario"),
-}
 _USD_FORMATS = ("usd", "usdc", "usdz")
 #: Steps of the harness check when a case does not say (1 s of simulated time at MuJoCo's 1 ms).
 DEFAULT_HARNESS_STEPS = 1000
@@ -281,10 +268,8 @@ def _check_config(cfg: dict, where: str) -> None:
         if scene is not None and not isinstance(scene, dict):
             raise InputError(f"[scene] must be a table, got {scene!r}")
         if cfg:
-            try:
-                from recon.reconstruct import ReconstructParams
-            except ImportError:
-                return  # the reconstruct stage will report itself unavailable
+            from recon.reconstruct import ReconstructParams
+
             ReconstructParams.from_dict({**cfg, "mesh_levels": None})
     except InputError as e:
         raise InputError(f"{where}: config: {e}") from None
@@ -429,39 +414,6 @@ def read_manifest(path) -> list[CaseSpec]:
 
 
 # =========================================================================== stages
-class StageUnavailable(Exception):
-    """The code of a stage cannot be imported (yet)."""
-
-
-def stage_function(name: str):
-    """The callable behind stage ``name``; raises :class:`StageUnavailable` when it does not import."""
-    mod_name, attr = _STAGE_CODE[name]
-    try:
-        mod = importlib.import_module(mod_name)
-    except ImportError as e:
-        raise StageUnavailable(f"{mod_name}: {type(e).__name__}: {e}") from None
-    fn = getattr(mod, attr, None)
-    if fn is None:
-        raise StageUnavailable(f"{mod_name} has no {attr}")
-    return fn
-
-
-def stage_available(name: str) -> bool:
-    try:
-        stage_function(name)
-        return True
-    except StageUnavailable:
-        return False
-
-
-def _usd_available() -> bool:
-    try:
-        importlib.import_module("scenes.usd")
-        return True
-    except ImportError:
-        return False
-
-
 class _Case:
     """Mutable state of one case while its stages run (inside the worker)."""
 
@@ -471,31 +423,18 @@ class _Case:
         self.volume = None
         self.graph = None
         self.surface = None
-        self.scene_dir: Path | None = None
-        self.scene_has_wire = False
+        self.scene = None           # scenes.Scene, in memory
         self.drawn: dict | None = None
         self.quality: dict = {}
         self.details: dict = {}
-        self.unavailable: list[str] = []  # parts of stages left out because their code is missing
 
 
 def _write_json(path: Path, obj) -> None:
+    from recon._files import atomic_write_text
+    from recon._json import dumps
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=1, default=_json_default), encoding="utf-8")
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (set, tuple)):
-        return list(o)
-    return str(o)
+    atomic_write_text(path, dumps(obj))
 
 
 def _stage_load(c: _Case) -> str:
@@ -538,8 +477,8 @@ def _stage_reconstruct(c: _Case) -> str:
     s = c.spec
     if s.kind == "graph":
         return "skipped: not applicable (graph input)"
-    fn = stage_function("reconstruct")
     from recon.reconstruct import ReconstructParams
+    from recon.reconstruct import reconstruct as fn
 
     cfg = {k: v for k, v in s.config.items() if k not in ("mesh", "scene")}
     params = ReconstructParams.from_dict({**cfg, "mesh_levels": None})
@@ -571,8 +510,7 @@ def _stage_reconstruct(c: _Case) -> str:
 
 def _stage_mesh(c: _Case) -> str:
     s = c.spec
-    mesh_graph = stage_function("mesh")
-    from recon.mesh import MeshParams, write_mesh_outputs
+    from recon.mesh import MeshParams, mesh_graph, write_mesh_outputs
 
     params = MeshParams.from_dict(s.config["mesh"]) if "mesh" in s.config else MeshParams()
     c.surface = mesh_graph(c.graph, levels=s.levels, open_ends=s.open_ends, params=params)
@@ -591,17 +529,10 @@ def _stage_mesh(c: _Case) -> str:
 
 def _stage_scene(c: _Case) -> str:
     s = c.spec
-    build_scene = stage_function("scene")
-    from scenes.build import SceneParams
+    from scenes.build import SceneParams, assemble_scene
 
     formats = list(s.formats)
     note = ""
-    if any(f in _USD_FORMATS for f in formats) and not _usd_available():
-        formats = [f for f in formats if f not in _USD_FORMATS]
-        note = "; usd skipped: scenes.usd not available"
-        c.unavailable.append("usd")
-        if not formats:
-            raise StageUnavailable("scenes.usd (only USD formats were asked)")
     kw = dict(s.config.get("scene", {}))
     if isinstance(kw.get("proxies"), dict) or isinstance(kw.get("options"), dict):
         from scenes.mjcf import SceneOptions
@@ -628,9 +559,9 @@ def _stage_scene(c: _Case) -> str:
         note += "; no guidewire: the vessel has no open end to insert it from"
     out = c.tmp / "scene"
     out.mkdir()
-    rep = build_scene(c.graph, c.surface, out, formats=formats, wire=wire, params=params)
-    c.scene_has_wire = wire is not None
-    c.scene_dir = out
+    c.scene = assemble_scene(c.graph, c.surface, wire=wire, params=params, name=s.name,
+                             push_check="mjcf" in formats or "png" in formats)
+    rep = c.scene.write(out, formats=formats)
     walls, lumen = rep.get("walls", {}), rep.get("lumen", {})
     c.quality.update(lumen_proxies=lumen.get("count"), wall_proxies=walls.get("count"),
                      lumen_dev_max_mm=_round(lumen.get("deviation", {}).get("max_mm")),
@@ -647,12 +578,12 @@ def _stage_harness(c: _Case) -> str:
     :func:`vascsim.scenario.write_run` into ``harness/`` (``summary.json``, ``contacts.npz``; ``run.usda``
     when the case asks for USD, ``frames.png`` with ``picture``)."""
     s = c.spec
-    run_scenario = stage_function("harness")
-    from vascsim.scenario import write_run
+    from .pipeline import scene_from_built
+    from .scenario import run_scenario, write_run
 
-    if c.scene_dir is None:
+    if c.scene is None:
         return "skipped: needs the scene"
-    if not c.scene_has_wire:
+    if c.scene.wire is None:
         return "skipped: the scene has no guidewire"
     out = c.tmp / "harness"
     out.mkdir()
@@ -661,8 +592,8 @@ def _stage_harness(c: _Case) -> str:
         kw["target"] = s.target
     if s.harness_mode is not None:
         kw["mode"] = s.harness_mode
-    res = run_scenario(str(c.scene_dir), **kw)
-    usd = any(f in _USD_FORMATS for f in s.formats) and _usd_available()
+    res = run_scenario(scene_from_built(c.scene), **kw)
+    usd = any(f in _USD_FORMATS for f in s.formats)
     summ = write_run(res, out, png=s.picture, usd=usd)
     c.quality.update(harness_reached=summ.get("reached_target"), harness_escaped=summ.get("escaped"),
                      harness_max_penetration_mm=_round(summ.get("max_penetration_mm")),
@@ -823,8 +754,7 @@ def case_complete(case_dir, spec: CaseSpec, *, verify: str = "hash") -> tuple[bo
 
     Complete means: ``outputs.json`` is there and parses; it was written for the same case
     parameters (hash) and the same input content (size + SHA-256); every file it lists
-    exists with its recorded size and (``verify="hash"``) SHA-256; no stage that was
-    unavailable then is importable now.
+    exists with its recorded size and (``verify="hash"``) SHA-256.
     """
     case_dir = Path(case_dir)
     man_path = case_dir / "outputs.json"
@@ -849,9 +779,6 @@ def case_complete(case_dir, spec: CaseSpec, *, verify: str = "hash") -> tuple[bo
             return False, f"{rel} has {q.stat().st_size} bytes, expected {want.get('size')}"
         if verify == "hash" and _sha256(q) != want.get("sha256"):
             return False, f"{rel} content differs from its recorded SHA-256"
-    now = [s for s in man.get("unavailable_stages", []) if (_usd_available() if s == "usd" else stage_available(s))]
-    if now:
-        return False, f"stage(s) {now} became available"
     return True, "complete"
 
 
@@ -920,7 +847,6 @@ def _run_case_locked(spec, out, case_dir, why, memory_limit):
                     "host": os.uname().nodename, "pid": os.getpid(), "redo_reason": why, "removed_stale": stale,
                     "stages": {}, "quality": {}, "spec": spec.to_dict()}
     error_text = None
-    unavailable: list[str] = []
     _trim_heap()
     with staged_output_dir(case_dir, force=True) as tmp:
         tmp = Path(tmp)
@@ -944,9 +870,6 @@ def _run_case_locked(spec, out, case_dir, why, memory_limit):
                 t0 = time.perf_counter()
                 try:
                     st = _RUNNERS[name](c)
-                except StageUnavailable as e:
-                    st = f"skipped: stage not available ({e})"
-                    unavailable.append(name)
                 except BaseException as e:  # noqa: BLE001 (one case must never stop the batch)
                     if isinstance(e, KeyboardInterrupt):
                         raise
@@ -965,7 +888,7 @@ def _run_case_locked(spec, out, case_dir, why, memory_limit):
                     except MemoryError:  # still under the cap: keep what can be kept
                         error_text = f"{type(e).__name__} (no traceback: out of memory formatting it)\n"
                     del e
-                    c.volume = c.surface = None
+                    c.volume = c.surface = c.scene = None
                     _trim_heap()
                 stage_peak = _peak_mb()
                 peaks = [p for p in (peak, stage_peak, c.details.pop("reconstruct_peak_mb", None)) if p is not None]
@@ -973,7 +896,6 @@ def _run_case_locked(spec, out, case_dir, why, memory_limit):
                 status["stages"][name] = {"status": st, "seconds": round(time.perf_counter() - t0, 3),
                                           "peak_mb": stage_peak}
             cap_info = dict(cap)
-        unavailable += c.unavailable
         if c.graph is not None and failed is None:
             from recon.graph_io import write_graph
 
@@ -984,12 +906,7 @@ def _run_case_locked(spec, out, case_dir, why, memory_limit):
         status["memory"] = cap_info
         status["memory_limit_mb"] = cap_info.get("limit_mb") or (round(limit / 2**20, 1) if limit else None)
         status["peak_mb"] = peak
-        if failed is not None:
-            status["status"] = "error"
-        elif unavailable:
-            status["status"] = "partial"
-        else:
-            status["status"] = "ok"
+        status["status"] = "error" if failed is not None else "ok"
         status["seconds"] = round(time.perf_counter() - t_case, 3)
         status["cpu_seconds"] = round(time.process_time() - cpu_case, 3)  # this process, all its threads
         if error_text is not None:
@@ -998,7 +915,7 @@ def _run_case_locked(spec, out, case_dir, why, memory_limit):
         if failed is None:
             _write_json(tmp / "outputs.json", {
                 "case": spec.name, "spec_hash": spec.spec_hash(), "input": _input_fingerprint(spec.input),
-                "unavailable_stages": unavailable, "vascsim": _version(),
+                "vascsim": _version(),
                 "files": _file_list(tmp, hashes=True)})
         c = None
     _trim_heap()
@@ -1028,6 +945,8 @@ def _version() -> str:
 
 # =========================================================================== the batch
 def _write_summary(out: Path, meta: dict, records: list[dict]) -> None:
+    from recon._json import dumps
+
     from ._outdir import atomic_write_bytes
 
     counts: dict[str, int] = {}
@@ -1036,7 +955,7 @@ def _write_summary(out: Path, meta: dict, records: list[dict]) -> None:
         counts[key] = counts.get(key, 0) + 1
     skipped = sum(1 for r in records if str(r.get("action", "")).startswith("skipped"))
     doc = {**meta, "counts": counts, "skipped_complete": skipped, "cases": records}
-    atomic_write_bytes(out / "batch.json", json.dumps(doc, indent=1, default=_json_default).encode())
+    atomic_write_bytes(out / "batch.json", dumps(doc).encode())
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(SUMMARY_COLUMNS), extrasaction="ignore", lineterminator="\n")
     w.writeheader()
@@ -1171,8 +1090,7 @@ def run_batch(manifest, out, *, scheduler: str | None = None, workers: int | Non
                                                         if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
     meta = {"vascsim": _version(), "manifest": str(manifest) if isinstance(manifest, (str, os.PathLike)) else None,
             "out": str(out.resolve()), "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "finished": None,
-            "interrupted": False, "force": bool(force), "verify": verify, "engine": None,
-            "stages_available": {s: stage_available(s) for s in STAGES}}
+            "interrupted": False, "force": bool(force), "verify": verify, "engine": None}
     records: dict[str, dict] = {}
     order = [c.name for c in cases]
     by_name = {c.name: c for c in cases}
@@ -1224,17 +1142,15 @@ def run_batch(manifest, out, *, scheduler: str | None = None, workers: int | Non
 
 
 def _counts_text(records) -> str:
-    ok = err = skip = part = 0
+    ok = err = skip = 0
     for r in records:
         if str(r.get("action", "")).startswith("skipped"):
             skip += 1
         elif r.get("status") == "error":
             err += 1
-        elif r.get("status") == "partial":
-            part += 1
         else:
             ok += 1
-    return f"ok={ok} partial={part} error={err} skipped={skip}"
+    return f"ok={ok} error={err} skipped={skip}"
 
 
 def _bar(total, progress):
