@@ -103,6 +103,9 @@ class TilingParams:
     side_max_ratio : largest side / through-vessel radius ratio that gets a window.
     side_min_angle_deg : smallest angle between a window's side branch and the
         through-going vessel.
+    funnel_max_offset_radii : a funnel joint's branch ends sit at most this many square corner
+        radii from the joint (0 = the separation solve's offsets, which can span most of a
+        chain where branch ends never separate).
     fit_to_lumen : refit each inner cross-section of a tube to the union of round cones of its
         own raw centerline samples (the traced lumen): in the section's plane, the circle
         through the lumen's boundary along 8 rays (least squares) gives the section's centre
@@ -129,6 +132,7 @@ class TilingParams:
     window_inset: float = 1.3
     side_max_ratio: float = 0.6
     side_min_angle_deg: float = 25.0
+    funnel_max_offset_radii: float = 3.0
     fit_to_lumen: bool = False
     fit_max_shift_radii: float = 0.5
 
@@ -874,6 +878,21 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
                     chains[ci].d1 = di
             del templ[cid]
         clamp_offsets()
+    # a funnel needs no separation: the separation solve's offsets there (up to 95 % of a chain,
+    # tens of millimetres where a tracer drew two daughters along one segment or a branch back
+    # along its parent) would be a convex web that long; a few radii are enough room
+    if params.funnel_max_offset_radii > 0:
+        for cid in fallback:
+            for ci, side in live.get(cid, []):
+                ch = chains[ci]
+                if ci in contracted:
+                    continue
+                at = 0.0 if side == 0 else ch.curve.length
+                cap = params.funnel_max_offset_radii * K * np.sqrt(2.0) * float(ch.curve.radius(at))
+                if side == 0:
+                    ch.d0 = min(ch.d0, cap)
+                else:
+                    ch.d1 = min(ch.d1, cap)
     info["funnel_joints"] = len(fallback)
     info["swallowed_branches"] = sorted(int(p.branch) for ci in swallowed for p in chains[ci].pieces)
     for n, g in win.items():
