@@ -11,6 +11,24 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
+def _cuda_available() -> bool:
+    try:
+        import warp as wp
+    except ImportError:
+        return False
+    wp.config.quiet = True
+    wp.init()
+    return wp.get_cuda_device_count() > 0
+
+
+@pytest.fixture(params=["cpu", pytest.param("cuda:0", marks=pytest.mark.cuda)])
+def device(request):
+    """Every Warp device kind: ``cpu``, and ``cuda:0`` (marked ``cuda``; skipped without one)."""
+    if request.param != "cpu" and not _cuda_available():
+        pytest.skip(f"{request.param} is not available here")
+    return request.param
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``../shared/data`` beside the repo; tests that need it skip when it is absent."""

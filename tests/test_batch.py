@@ -278,6 +278,7 @@ def resumed_batch(tmp_path_factory):
             "half": half, "stamp": stamp, "damaged": damaged, "leftover": leftover}
 
 
+@pytest.mark.heavy
 def test_resume_skips_complete_cases_and_redoes_half_written_ones(resumed_batch):
     b = resumed_batch
     rows, out = b["rows"], b["out"]
@@ -312,6 +313,7 @@ def test_resume_skips_complete_cases_and_redoes_half_written_ones(resumed_batch)
     assert case_complete(out / "y", specs["y"])[0]
 
 
+@pytest.mark.heavy
 def test_failures_are_recorded_and_the_others_finish(resumed_batch):
     rows, out = resumed_batch["rows"], resumed_batch["out"]
     assert resumed_batch["rc"] == 1  # some cases failed
@@ -351,6 +353,7 @@ def test_failures_are_recorded_and_the_others_finish(resumed_batch):
     assert resumed_batch["doc"]["engine"]["workers"] == 2
 
 
+@pytest.mark.heavy
 def test_batch_variants_are_reproducible(resumed_batch):
     out = resumed_batch["out"]
     a = (out / "yv_v000" / "graph.json").read_bytes()

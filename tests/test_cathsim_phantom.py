@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.heavy   # (module: a shared fixture of tens of seconds)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -2,9 +2,12 @@
 
 import json
 
+import pytest
+
 from vascsim.cli import main
 
 
+@pytest.mark.heavy
 def test_demo_runs_the_whole_chain(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--steps", "300"]) == 0

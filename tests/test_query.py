@@ -40,14 +40,6 @@ OFFSET = np.array([150.0, -80.0, 40.0])  # real scans sit hundreds of mm from th
 
 wp.config.quiet = True
 wp.init()
-DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
-
-
-@pytest.fixture(params=["cpu", "cuda:0"])
-def device(request):
-    if request.param not in DEVICES:
-        pytest.skip(f"{request.param} is not available here")
-    return request.param
 
 
 # ----------------------------------------------------------------------------- references
@@ -287,6 +279,7 @@ def test_capsules_outside_exact(device, name):
     np.testing.assert_allclose(res.arclength[out], _arclength_ref(L, j, c), atol=ATOL_MM * 10)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", list(SCENES))
 def test_capsules_inside_is_distance_to_union_boundary(device, name):
     q, L = _query(name, device)

@@ -16,7 +16,6 @@ wp = pytest.importorskip("warp")
 
 from test_query import (  # noqa: E402
     ATOL_MM,
-    DEVICES,
     MESH_ATOL_MM,
     SCENES,
     _bbox_points,
@@ -26,13 +25,6 @@ from test_query import (  # noqa: E402
     _union_min_sdf,
 )
 from vascsim.query import STATUS_BOUND, STATUS_EXACT, VesselQuery  # noqa: E402
-
-
-@pytest.fixture(params=["cpu", "cuda:0"])
-def device(request):
-    if request.param not in DEVICES:
-        pytest.skip(f"{request.param} is not available here")
-    return request.param
 
 
 _CACHE = {}

@@ -57,6 +57,7 @@ def _run_oracle(tool, tmp_path, monkeypatch, poses):
     return out, json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.heavy
 def test_oracle_run_writes_every_output(tool, tmp_path, monkeypatch, capsys):
     out, res = _run_oracle(tool, tmp_path, monkeypatch, "0,3")
     md = (out / "results.md").read_text()

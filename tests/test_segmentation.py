@@ -14,21 +14,11 @@ from recon.levelset import (LevelSetParams, estimate_vessel_statistics, levelset
 from recon.volume import Volume
 
 
-def _devices():
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.init()
-    return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
-
-
-DEVICES = _devices()
 # float32 kernels against float64 NumPy: relative rounding of the sums involved
 KERNEL_RTOL = 1e-4
 
 
 # ----------------------------------------------------------------------------- kernels vs NumPy
-@pytest.mark.parametrize("device", DEVICES)
 def test_levelset_kernel_matches_numpy(device):
     import warp as wp
 
@@ -64,7 +54,6 @@ def test_levelset_kernel_matches_numpy(device):
     assert abs(n_flips - ref_flips) <= 1
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("full", [True, False])
 def test_diffusion_kernels_match_numpy(device, full):
     import warp as wp
@@ -90,7 +79,6 @@ def test_diffusion_kernels_match_numpy(device, full):
     np.testing.assert_allclose(got, ref, rtol=KERNEL_RTOL, atol=KERNEL_RTOL * 100)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_warp_gaussian_matches_scipy(device):
     import warp as wp
 
@@ -108,7 +96,6 @@ def test_warp_gaussian_matches_scipy(device):
                                atol=1e-3)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_radius_kernel_matches_numpy(device):
     import recon.radius as R
 

@@ -1,7 +1,6 @@
 """Homotopic thinning (recon.skeleton) and the skeleton graph (recon.centerline)."""
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage as ndi
@@ -14,15 +13,6 @@ from recon.skeleton import SkeletonParams, is_simple_reference, simple_point_tab
 from recon.volume import Volume
 
 
-def _devices():
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.init()
-    return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
-
-
-DEVICES = _devices()
 
 
 def _topology(m):
@@ -33,7 +23,6 @@ def _topology(m):
 
 
 # ----------------------------------------------------------------------------- simple points
-@pytest.mark.parametrize("device", DEVICES)
 def test_simple_point_kernel_matches_reference(device):
     import warp as wp
 
