@@ -146,6 +146,14 @@ def skeleton_to_graph(skeleton: np.ndarray, distance: np.ndarray, volume) -> Vas
 
     # junction clusters: connected components of voxels with degree >= 3
     node_of = np.full(len(idx), -1, np.int64)
+    toward: dict[int, int] = {}   # cluster voxel -> next voxel toward its cluster's node voxel
+
+    def to_node(v) -> list:
+        """Voxels from cluster voxel ``v`` to its node voxel (``[v]`` for a one-voxel node)."""
+        out = [int(v)]
+        while toward.get(out[-1], -1) >= 0:
+            out.append(toward[out[-1]])
+        return out
     jvox = np.nonzero(deg >= 3)[0]
     for v in jvox:
         if node_of[v] >= 0:
@@ -161,9 +169,24 @@ def skeleton_to_graph(skeleton: np.ndarray, distance: np.ndarray, volume) -> Vas
                     node_of[b] = -2
                     stack.append(b)
         members = np.array(members)
-        nid = g.add_node(pos[members].mean(axis=0))
+        # the node sits on the member nearest the cluster's centroid, and each branch runs to
+        # it through the cluster's voxels: a large cluster (a junction of many branches, a
+        # blob's skeleton) would otherwise send straight spikes from its centroid to every
+        # branch's first voxel, through the background
+        centre = int(members[np.argmin(np.linalg.norm(pos[members] - pos[members].mean(axis=0), axis=1))])
+        nid = g.add_node(pos[centre])
         g.attrs["node_kind"][nid] = "joint"
         node_of[members] = nid
+        if len(members) > 1:
+            inset = set(int(m) for m in members)
+            toward[centre] = -1
+            queue = [centre]
+            for a in queue:                       # breadth-first: parents toward the centre
+                for b in adj[a]:
+                    b = int(b)
+                    if b in inset and b not in toward:
+                        toward[b] = a
+                        queue.append(b)
     for v in np.nonzero(deg == 1)[0]:
         nid = g.add_node(pos[v])
         g.attrs["node_kind"][nid] = "end"
@@ -208,11 +231,14 @@ def skeleton_to_graph(skeleton: np.ndarray, distance: np.ndarray, volume) -> Vas
             seen_steps.add((end_vox, path[-2] if len(path) >= 2 else v))
             tgt = int(node_of[end_vox])
             inner = path[:-1]
-            pts = np.vstack([g.nodes[nid], pos[inner], g.nodes[tgt]]) if inner else np.vstack(
-                [g.nodes[nid], g.nodes[tgt]])
-            rr = np.concatenate([[node_radius[nid]], rad[inner], [node_radius[tgt]]])
             if tgt == nid and len(inner) < 2:
                 continue  # a tiny loop inside a junction cluster
+            head = to_node(v)[::-1]            # node voxel ... v
+            tail = to_node(end_vox)            # end_vox ... node voxel
+            chain = head + list(inner) + tail
+            pts = pos[chain]
+            rr = rad[chain].copy()
+            rr[0], rr[-1] = node_radius[nid], node_radius[tgt]
             if len(pts) == 2 and np.allclose(pts[0], pts[1]):
                 continue
             _add_branch_split_loops(g, nid, tgt, pts, rr)
