@@ -34,6 +34,93 @@ CREASE_BUDGET = wp.constant(48)  # pair solves per point in the general crease s
 COVER_TRIES = wp.constant(4)  # creases of the deepest primitive tried first
 
 
+# ----------------------------------------------------------------------------- argument groups
+# The arguments that travel together, one struct each, filled once by :mod:`vascsim.query`
+# (the geometry when it is built, the answers per output buffer); a kernel unpacks the members
+# it reads into locals of the same names at its top.
+@wp.struct
+class Frame:
+    """Points in: local = p * in_scale - in_shift (mm, origin-shifted); answers out:
+    (local + out_shift) * out_scale."""
+    in_scale: float
+    in_shift: wp.vec3
+    out_scale: float
+    out_shift: wp.vec3
+
+
+@wp.struct
+class Answers:
+    """Per point: signed distance, wall point, outward normal, branch, segment, the primitive
+    (capsules) or face (mesh) index, arc length along the branch, status."""
+    distance: wp.array(dtype=wp.float32)
+    closest: wp.array(dtype=wp.vec3)
+    normal: wp.array(dtype=wp.vec3)
+    branch: wp.array(dtype=wp.int32)
+    segment: wp.array(dtype=wp.int32)
+    index: wp.array(dtype=wp.int32)
+    arclength: wp.array(dtype=wp.float32)
+    status: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class Capsules:
+    """The round-cone primitives (see the module docs) and their BVH."""
+    bvh_id: wp.uint64
+    prim_a: wp.array(dtype=wp.vec4)
+    prim_b: wp.array(dtype=wp.vec4)
+    prim_c: wp.array(dtype=wp.vec4)
+    prim_sphere: wp.array(dtype=wp.vec4)
+    prim_p0: wp.array(dtype=wp.vec3)
+    prim_w: wp.array(dtype=wp.vec3)
+    prim_s: wp.array(dtype=wp.vec2)
+    prim_branch: wp.array(dtype=wp.int32)
+    prim_segment: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class SeedGrid:
+    """Cold-start search radius: a coarse grid of upper bounds on the distance to the wall."""
+    lo: wp.vec3
+    h: float
+    dims: wp.vec3i
+    seeds: wp.array2d(dtype=wp.int32)
+    ub: wp.array(dtype=wp.float32)
+
+
+@wp.struct
+class Surface:
+    """The triangulated surface: its Warp mesh, per face its three vertices, the
+    pseudo-normals, provenance (branch, round cone) and the round cones' arc-length frames."""
+    mesh_id: wp.uint64
+    tri_a: wp.array(dtype=wp.vec3)
+    tri_b: wp.array(dtype=wp.vec3)
+    tri_c: wp.array(dtype=wp.vec3)
+    mesh_indices: wp.array(dtype=wp.int32)
+    vert_normal: wp.array(dtype=wp.vec3)
+    edge_normal: wp.array(dtype=wp.vec3)
+    face_branch: wp.array(dtype=wp.int32)
+    face_prim: wp.array(dtype=wp.int32)
+    prim_p0: wp.array(dtype=wp.vec3)
+    prim_w: wp.array(dtype=wp.vec3)
+    prim_s: wp.array(dtype=wp.vec2)
+    prim_segment: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class Band:
+    """The narrow band: cells of side h from lo in blocks (block_table), each with its range
+    of candidates (index, key, gradient) and the bound on what was left out (cell_rest)."""
+    lo: wp.vec3
+    h: float
+    bdims: wp.vec3i
+    block_table: wp.array(dtype=wp.int32)
+    cell_range: wp.array(dtype=wp.vec2i)
+    cell_rest: wp.array(dtype=wp.float32)
+    cand_idx: wp.array(dtype=wp.int32)
+    cand_key: wp.array(dtype=wp.float32)
+    cand_grad: wp.array(dtype=wp.vec3)
+
+
 @wp.func
 def any_perp(e: wp.vec3):
     """A unit vector perpendicular to the unit vector ``e`` (deterministic)."""
@@ -359,47 +446,49 @@ def nan3():
 
 @wp.kernel
 def capsule_query_kernel(
-    # In: geometry
-    bvh_id: wp.uint64,
-    prim_a: wp.array(dtype=wp.vec4),
-    prim_b: wp.array(dtype=wp.vec4),
-    prim_c: wp.array(dtype=wp.vec4),
-    prim_sphere: wp.array(dtype=wp.vec4),
-    prim_p0: wp.array(dtype=wp.vec3),
-    prim_w: wp.array(dtype=wp.vec3),
-    prim_s: wp.array(dtype=wp.vec2),
-    prim_branch: wp.array(dtype=wp.int32),
-    prim_segment: wp.array(dtype=wp.int32),
-    # In: seed grid (cold-start search radius)
-    grid_lo: wp.vec3,
-    grid_h: float,
-    grid_dims: wp.vec3i,
-    grid_seeds: wp.array2d(dtype=wp.int32),
-    grid_ub: wp.array(dtype=wp.float32),
-    # In: points (visited in the order ``order`` when use_order) and frame (local = points * in_scale - in_shift; out = (local + out_shift) * out_scale)
+    geometry: Capsules,
+    grid: SeedGrid,
+    # In: points (visited in the order ``order`` when use_order) and frame
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
     use_order: int,
     # In: when use_active, only the first active[0] entries of ``order`` are visited (the rest return)
     active: wp.array(dtype=wp.int32),
     use_active: int,
-    in_scale: float,
-    in_shift: wp.vec3,
-    out_scale: float,
-    out_shift: wp.vec3,
+    frame: Frame,
     warm: int,
     tol: float,
     max_coord: float,
     # Out (closest and status are also read when warm == 1)
-    distance: wp.array(dtype=wp.float32),
-    closest: wp.array(dtype=wp.vec3),
-    normal: wp.array(dtype=wp.vec3),
-    branch: wp.array(dtype=wp.int32),
-    segment: wp.array(dtype=wp.int32),
-    primitive: wp.array(dtype=wp.int32),
-    arclength: wp.array(dtype=wp.float32),
-    status: wp.array(dtype=wp.int32),
+    answers: Answers,
 ):
+    bvh_id = geometry.bvh_id
+    prim_a = geometry.prim_a
+    prim_b = geometry.prim_b
+    prim_c = geometry.prim_c
+    prim_sphere = geometry.prim_sphere
+    prim_p0 = geometry.prim_p0
+    prim_w = geometry.prim_w
+    prim_s = geometry.prim_s
+    prim_branch = geometry.prim_branch
+    prim_segment = geometry.prim_segment
+    grid_lo = grid.lo
+    grid_h = grid.h
+    grid_dims = grid.dims
+    grid_seeds = grid.seeds
+    grid_ub = grid.ub
+    in_scale = frame.in_scale
+    in_shift = frame.in_shift
+    out_scale = frame.out_scale
+    out_shift = frame.out_shift
+    distance = answers.distance
+    closest = answers.closest
+    normal = answers.normal
+    branch = answers.branch
+    segment = answers.segment
+    primitive = answers.index
+    arclength = answers.arclength
+    status = answers.status
     tid = wp.tid()
     if use_active != 0:
         if tid >= active[0]:
@@ -706,42 +795,44 @@ def mesh_closest(mesh_id: wp.uint64, p: wp.vec3, max_dist: float, winding: int,
 
 @wp.kernel
 def mesh_query_kernel(
-    # In: geometry
-    mesh_id: wp.uint64,
-    mesh_indices: wp.array(dtype=wp.int32),
-    vert_normal: wp.array(dtype=wp.vec3),
-    edge_normal: wp.array(dtype=wp.vec3),
-    face_branch: wp.array(dtype=wp.int32),
-    face_prim: wp.array(dtype=wp.int32),
-    prim_p0: wp.array(dtype=wp.vec3),
-    prim_w: wp.array(dtype=wp.vec3),
-    prim_s: wp.array(dtype=wp.vec2),
-    prim_segment: wp.array(dtype=wp.int32),
-    # In: points (visited in the order ``order`` when use_order) and frame (local = points * in_scale - in_shift; out = (local + out_shift) * out_scale)
+    geometry: Surface,
+    # In: points (visited in the order ``order`` when use_order) and frame
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
     use_order: int,
     # In: when use_active, only the first active[0] entries of ``order`` are visited (the rest return)
     active: wp.array(dtype=wp.int32),
     use_active: int,
-    in_scale: float,
-    in_shift: wp.vec3,
-    out_scale: float,
-    out_shift: wp.vec3,
+    frame: Frame,
     warm: int,
     tol: float,
     max_coord: float,
     winding: int,
     # Out (closest and status are also read when warm == 1)
-    distance: wp.array(dtype=wp.float32),
-    closest: wp.array(dtype=wp.vec3),
-    normal: wp.array(dtype=wp.vec3),
-    branch: wp.array(dtype=wp.int32),
-    segment: wp.array(dtype=wp.int32),
-    face: wp.array(dtype=wp.int32),
-    arclength: wp.array(dtype=wp.float32),
-    status: wp.array(dtype=wp.int32),
+    answers: Answers,
 ):
+    mesh_id = geometry.mesh_id
+    mesh_indices = geometry.mesh_indices
+    vert_normal = geometry.vert_normal
+    edge_normal = geometry.edge_normal
+    face_branch = geometry.face_branch
+    face_prim = geometry.face_prim
+    prim_p0 = geometry.prim_p0
+    prim_w = geometry.prim_w
+    prim_s = geometry.prim_s
+    prim_segment = geometry.prim_segment
+    in_scale = frame.in_scale
+    in_shift = frame.in_shift
+    out_scale = frame.out_scale
+    out_shift = frame.out_shift
+    distance = answers.distance
+    closest = answers.closest
+    normal = answers.normal
+    branch = answers.branch
+    segment = answers.segment
+    face = answers.index
+    arclength = answers.arclength
+    status = answers.status
     tid = wp.tid()
     if use_active != 0:
         if tid >= active[0]:
@@ -957,44 +1048,17 @@ def tri_closest(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
 
 @wp.kernel
 def capsule_band_kernel(
-    # In: geometry
-    prim_a: wp.array(dtype=wp.vec4),
-    prim_b: wp.array(dtype=wp.vec4),
-    prim_c: wp.array(dtype=wp.vec4),
-    prim_p0: wp.array(dtype=wp.vec3),
-    prim_w: wp.array(dtype=wp.vec3),
-    prim_s: wp.array(dtype=wp.vec2),
-    prim_branch: wp.array(dtype=wp.int32),
-    prim_segment: wp.array(dtype=wp.int32),
-    # In: band
-    band_lo: wp.vec3,
-    band_h: float,
-    band_bdims: wp.vec3i,
-    block_table: wp.array(dtype=wp.int32),
-    cell_range: wp.array(dtype=wp.vec2i),
-    cell_rest: wp.array(dtype=wp.float32),
-    cand_idx: wp.array(dtype=wp.int32),
-    cand_key: wp.array(dtype=wp.float32),
-    cand_grad: wp.array(dtype=wp.vec3),
+    geometry: Capsules,
+    band: Band,
     # In: points (thread i answers point order[base + i] when use_order, else base + i) and frame
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
     use_order: int,
     base: int,
-    in_scale: float,
-    in_shift: wp.vec3,
-    out_scale: float,
-    out_shift: wp.vec3,
+    frame: Frame,
     tol: float,
     # Out (written only for the points answered here)
-    distance: wp.array(dtype=wp.float32),
-    closest: wp.array(dtype=wp.vec3),
-    normal: wp.array(dtype=wp.vec3),
-    branch: wp.array(dtype=wp.int32),
-    segment: wp.array(dtype=wp.int32),
-    primitive: wp.array(dtype=wp.int32),
-    arclength: wp.array(dtype=wp.float32),
-    status: wp.array(dtype=wp.int32),
+    answers: Answers,
     # Out: points left to the BVH kernel, appended at pend_list[pend_base + atomic_add(pend_count[chunk])]
     pend_list: wp.array(dtype=wp.int32),
     pend_base: int,
@@ -1007,6 +1071,35 @@ def capsule_band_kernel(
     far) are appended to ``pend_list`` for :func:`capsule_query_kernel`. The list of a cell
     with centre c holds every k with f_k(c) <= |d(c)| + 2 * half-diagonal, a superset of the
     primitives that can be nearest, or cover the nearest wall point, of any point of the cell."""
+    prim_a = geometry.prim_a
+    prim_b = geometry.prim_b
+    prim_c = geometry.prim_c
+    prim_p0 = geometry.prim_p0
+    prim_w = geometry.prim_w
+    prim_s = geometry.prim_s
+    prim_branch = geometry.prim_branch
+    prim_segment = geometry.prim_segment
+    band_lo = band.lo
+    band_h = band.h
+    band_bdims = band.bdims
+    block_table = band.block_table
+    cell_range = band.cell_range
+    cell_rest = band.cell_rest
+    cand_idx = band.cand_idx
+    cand_key = band.cand_key
+    cand_grad = band.cand_grad
+    in_scale = frame.in_scale
+    in_shift = frame.in_shift
+    out_scale = frame.out_scale
+    out_shift = frame.out_shift
+    distance = answers.distance
+    closest = answers.closest
+    normal = answers.normal
+    branch = answers.branch
+    segment = answers.segment
+    primitive = answers.index
+    arclength = answers.arclength
+    status = answers.status
     i = wp.tid() + base
     tid = i
     if use_order != 0:
@@ -1087,48 +1180,17 @@ def capsule_band_kernel(
 
 @wp.kernel
 def mesh_band_kernel(
-    # In: geometry (per face: its three vertices, local frame; the pseudo-normals of mesh_closest)
-    tri_a: wp.array(dtype=wp.vec3),
-    tri_b: wp.array(dtype=wp.vec3),
-    tri_c: wp.array(dtype=wp.vec3),
-    mesh_indices: wp.array(dtype=wp.int32),
-    vert_normal: wp.array(dtype=wp.vec3),
-    edge_normal: wp.array(dtype=wp.vec3),
-    face_branch: wp.array(dtype=wp.int32),
-    face_prim: wp.array(dtype=wp.int32),
-    prim_p0: wp.array(dtype=wp.vec3),
-    prim_w: wp.array(dtype=wp.vec3),
-    prim_s: wp.array(dtype=wp.vec2),
-    prim_segment: wp.array(dtype=wp.int32),
-    # In: band
-    band_lo: wp.vec3,
-    band_h: float,
-    band_bdims: wp.vec3i,
-    block_table: wp.array(dtype=wp.int32),
-    cell_range: wp.array(dtype=wp.vec2i),
-    cell_rest: wp.array(dtype=wp.float32),
-    cand_idx: wp.array(dtype=wp.int32),
-    cand_key: wp.array(dtype=wp.float32),
-    cand_grad: wp.array(dtype=wp.vec3),
+    geometry: Surface,
+    band: Band,
     # In: points and frame (as capsule_band_kernel)
     points: wp.array(dtype=wp.vec3),
     order: wp.array(dtype=wp.int32),
     use_order: int,
     base: int,
-    in_scale: float,
-    in_shift: wp.vec3,
-    out_scale: float,
-    out_shift: wp.vec3,
+    frame: Frame,
     tol: float,
     # Out
-    distance: wp.array(dtype=wp.float32),
-    closest: wp.array(dtype=wp.vec3),
-    normal: wp.array(dtype=wp.vec3),
-    branch: wp.array(dtype=wp.int32),
-    segment: wp.array(dtype=wp.int32),
-    face: wp.array(dtype=wp.int32),
-    arclength: wp.array(dtype=wp.float32),
-    status: wp.array(dtype=wp.int32),
+    answers: Answers,
     # Out: points left to mesh_query_kernel
     pend_list: wp.array(dtype=wp.int32),
     pend_base: int,
@@ -1139,6 +1201,39 @@ def mesh_band_kernel(
     half-diagonal of the cell centre c, a superset of the nearest faces of the cell's points);
     ties go to the lower face index. Sign from the angle-weighted pseudo-normal of the closest
     feature, as :func:`mesh_closest`. Points off the band, NaN or far go to ``pend_list``."""
+    tri_a = geometry.tri_a
+    tri_b = geometry.tri_b
+    tri_c = geometry.tri_c
+    mesh_indices = geometry.mesh_indices
+    vert_normal = geometry.vert_normal
+    edge_normal = geometry.edge_normal
+    face_branch = geometry.face_branch
+    face_prim = geometry.face_prim
+    prim_p0 = geometry.prim_p0
+    prim_w = geometry.prim_w
+    prim_s = geometry.prim_s
+    prim_segment = geometry.prim_segment
+    band_lo = band.lo
+    band_h = band.h
+    band_bdims = band.bdims
+    block_table = band.block_table
+    cell_range = band.cell_range
+    cell_rest = band.cell_rest
+    cand_idx = band.cand_idx
+    cand_key = band.cand_key
+    cand_grad = band.cand_grad
+    in_scale = frame.in_scale
+    in_shift = frame.in_shift
+    out_scale = frame.out_scale
+    out_shift = frame.out_shift
+    distance = answers.distance
+    closest = answers.closest
+    normal = answers.normal
+    branch = answers.branch
+    segment = answers.segment
+    face = answers.index
+    arclength = answers.arclength
+    status = answers.status
     i = wp.tid() + base
     tid = i
     if use_order != 0:

@@ -53,10 +53,22 @@ class Band:
     cand_grad: object
     stats: dict = field(default_factory=dict)
 
-    def launch_args(self, wp):
-        return [wp.vec3(*self.lo.astype(np.float32)), float(self.h), wp.vec3i(*self.bdims.astype(np.int32)),
-                self.block_table, self.cell_range, self.cell_rest, self.cand_idx, self.cand_key,
-                self.cand_grad]
+    def struct(self):
+        """The band as the kernels' :class:`vascsim._kernels.Band` (made once)."""
+        b = getattr(self, "_struct", None)
+        if b is None:
+            import warp as wp
+
+            from . import _kernels as K
+
+            b = K.Band()
+            b.lo = wp.vec3(*self.lo.astype(np.float32))
+            b.h = float(self.h)
+            b.bdims = wp.vec3i(*self.bdims.astype(np.int32))
+            for name in ("block_table", "cell_range", "cell_rest", "cand_idx", "cand_key", "cand_grad"):
+                setattr(b, name, getattr(self, name))
+            self._struct = b
+        return b
 
 
 def _triangle_samples(t, h):

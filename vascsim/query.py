@@ -209,6 +209,18 @@ class QueryBuffers:
         return (self.distance, self.closest, self.normal, self.branch, self.segment, self.index,
                 self.arclength, self.status)
 
+    def _answers(self):
+        """These arrays as the kernels' :class:`vascsim._kernels.Answers` (made once)."""
+        a = getattr(self, "_answers_struct", None)
+        if a is None:
+            from . import _kernels as K
+
+            a = K.Answers()
+            for name in ("distance", "closest", "normal", "branch", "segment", "index", "arclength", "status"):
+                setattr(a, name, getattr(self, name))
+            self._answers_struct = a
+        return a
+
     def slice(self, lo: int, hi: int) -> "QueryBuffers":
         """A view of points ``lo:hi`` (no copy)."""
         v = object.__new__(QueryBuffers)
@@ -763,6 +775,13 @@ class VesselQuery:
             seeds=wp.array(seeds.astype(np.int32), dtype=wp.int32, device=dev),
             ub=wp.array(ub.astype(np.float32), dtype=wp.float32, device=dev))
         self.report.update(grid_dims=dims.tolist(), grid_cell_mm=gh)
+        caps.struct = K.Capsules()
+        caps.struct.bvh_id = bvh.id
+        for name, a in arr.items():
+            setattr(caps.struct, name, a)
+        caps.grid_struct = K.SeedGrid()
+        for name, v in caps.grid.items():
+            setattr(caps.grid_struct, name, v)
         return caps
 
     def _build_mesh(self):
@@ -803,6 +822,15 @@ class VesselQuery:
             z3 = wp.zeros(1, dtype=wp.vec3, device=dev)
             m.update(prim_p0=z3, prim_w=z3, prim_s=wp.zeros(1, dtype=wp.vec2, device=dev),
                      prim_segment=wp.zeros(1, dtype=wp.int32, device=dev))
+        from . import _kernels as K
+
+        st = K.Surface()
+        st.mesh_id = mesh.id
+        st.mesh_indices = indices
+        for name in ("tri_a", "tri_b", "tri_c", "vert_normal", "edge_normal", "face_branch", "face_prim",
+                     "prim_p0", "prim_w", "prim_s", "prim_segment"):
+            setattr(st, name, m[name])
+        m["struct"] = st
         return m
 
     def _face_primitives(self, vl, f, fb):
@@ -923,8 +951,11 @@ class VesselQuery:
                     self._mesh = self._build_mesh()
         threads = self.cpu_threads if dev.is_cpu else 1
         threads = max(1, min(threads, n // 4096 or 1))
-        isf = wp.vec3(*np.asarray(in_shift, np.float32))
-        osf = wp.vec3(*np.asarray(in_shift if out_shift is None else out_shift, np.float32))
+        frame = K.Frame()
+        frame.in_scale = float(in_scale)
+        frame.in_shift = isf = wp.vec3(*np.asarray(in_shift, np.float32))
+        frame.out_scale = float(out_scale)
+        frame.out_shift = wp.vec3(*np.asarray(in_shift if out_shift is None else out_shift, np.float32))
         maxc = float(self.max_coord_mm)
         use_order = self.reorder and n >= 4096
         if use_order:
@@ -951,49 +982,34 @@ class VesselQuery:
             return pts[lo:hi], out.slice(lo, hi), order
 
         if geometry == "capsules":
-            c = self._caps
-            a, g = c.arrays, c.grid
+            geom, grid = self._caps.struct, self._caps.grid_struct
 
             def bvh(lo, hi, i):
                 p_, o, od = views(lo, hi)
                 act = pend_count[i:i + 1] if use_band else dummy
                 wp.launch(K.capsule_query_kernel, dim=hi - lo, device=dev, inputs=[
-                    c.bvh.id, a["prim_a"], a["prim_b"], a["prim_c"], a["prim_sphere"], a["prim_p0"], a["prim_w"], a["prim_s"],
-                    a["prim_branch"], a["prim_segment"], g["lo"], g["h"], g["dims"], g["seeds"], g["ub"],
-                    p_, od, int(use_order or use_band), act, int(use_band), float(in_scale), isf, float(out_scale), osf,
-                    int(warm), float(self.tol_mm), maxc,
-                    o.distance, o.closest, o.normal, o.branch, o.segment, o.index, o.arclength, o.status])
+                    geom, grid, p_, od, int(use_order or use_band), act, int(use_band), frame,
+                    int(warm), float(self.tol_mm), maxc, o._answers()])
 
             def near(lo, hi, i):
                 wp.launch(K.capsule_band_kernel, dim=hi - lo, device=dev, inputs=[
-                    a["prim_a"], a["prim_b"], a["prim_c"], a["prim_p0"], a["prim_w"], a["prim_s"],
-                    a["prim_branch"], a["prim_segment"], *bnd.launch_args(wp),
-                    pts, order, int(use_order), int(lo), float(in_scale), isf, float(out_scale), osf,
-                    float(self.tol_mm),
-                    out.distance, out.closest, out.normal, out.branch, out.segment, out.index, out.arclength,
-                    out.status, pend_list, int(lo), pend_count, int(i)])
+                    geom, bnd.struct(), pts, order, int(use_order), int(lo), frame, float(self.tol_mm),
+                    out._answers(), pend_list, int(lo), pend_count, int(i)])
         else:
-            m = self._mesh
+            geom = self._mesh["struct"]
+            winding = int(self.mesh_sign == "winding")
 
             def bvh(lo, hi, i):
                 p_, o, od = views(lo, hi)
                 act = pend_count[i:i + 1] if use_band else dummy
                 wp.launch(K.mesh_query_kernel, dim=hi - lo, device=dev, inputs=[
-                    m["mesh"].id, m["indices"], m["vert_normal"], m["edge_normal"], m["face_branch"],
-                    m["face_prim"], m["prim_p0"], m["prim_w"], m["prim_s"], m["prim_segment"],
-                    p_, od, int(use_order or use_band), act, int(use_band), float(in_scale), isf, float(out_scale),
-                    osf, int(warm), float(self.tol_mm), maxc, int(self.mesh_sign == "winding"),
-                    o.distance, o.closest, o.normal, o.branch, o.segment, o.index, o.arclength, o.status])
+                    geom, p_, od, int(use_order or use_band), act, int(use_band), frame,
+                    int(warm), float(self.tol_mm), maxc, winding, o._answers()])
 
             def near(lo, hi, i):
                 wp.launch(K.mesh_band_kernel, dim=hi - lo, device=dev, inputs=[
-                    m["tri_a"], m["tri_b"], m["tri_c"], m["indices"], m["vert_normal"], m["edge_normal"],
-                    m["face_branch"], m["face_prim"], m["prim_p0"], m["prim_w"], m["prim_s"], m["prim_segment"],
-                    *bnd.launch_args(wp),
-                    pts, order, int(use_order), int(lo), float(in_scale), isf, float(out_scale), osf,
-                    float(self.tol_mm),
-                    out.distance, out.closest, out.normal, out.branch, out.segment, out.index, out.arclength,
-                    out.status, pend_list, int(lo), pend_count, int(i)])
+                    geom, bnd.struct(), pts, order, int(use_order), int(lo), frame, float(self.tol_mm),
+                    out._answers(), pend_list, int(lo), pend_count, int(i)])
 
         def one(lo, hi, i):
             if use_band:
