@@ -10,15 +10,16 @@ T-junction into 1.3 mm vessels (the demo network's basilar tip) the tip cannot p
 branch; retracting and retrying with another roll, and sweeping every roll while creeping in (tried,
 not kept), do not get it in. A more sharply shaped tip (a wire option of ``scenes``) would.
 
-Step rejection (``test_thin_wire_stays_inside_at_a_65_degree_side_branch``): with the 0.014" preset
-at the scene's 1 ms step, from about step 1150 the tip's last bending joints swing back and forth
-while the tip is held about 8 mm into the side branch, and without step rejection
-(``PenaltyParams.max_halvings=0``, strict xfail) a point near the joint is pushed about 0.4 mm
-through the side branch's wall at step 1257. Native mode (MuJoCo's own contacts) escapes there too
-(step 1477); at a 0.5 ms step the same run stays inside (``test_thin_wire_at_half_the_step_stays_inside``):
-a step-size limit of the thin wire's dynamics in contact, not a candidate miss (the one-step snap
-that a candidate miss would let through is ``tests/test_harness_snap.py``). The monitor now takes
-such a step again in 2 or 4 sub-steps and keeps the finer step for a while, so the run stays inside.
+Step rejection (``test_thin_wire_stays_inside_at_a_65_degree_side_branch``): with the old 0.014"
+preset (a solid 0.356 mm nitinol shaft along the whole wire) at the scene's 1 ms step, the tip's
+last bending joints swung back and forth while the tip was held about 8 mm into the side branch,
+and without step rejection a point near the joint was pushed about 0.4 mm through the side
+branch's wall at step 1257 (native mode too). The preset's tapered distal core (a tenth of the
+shaft's EI over its distal 140 mm) and the drive that rolls the tip's rest bend instead of the
+whole wire take away the pressed swing: without step rejection
+(``test_thin_wire_without_step_rejection_reaches_the_side_branch``) the wire now reaches the end
+of the side branch at 1 ms, staying inside with at most 0.1 mm of penetration, and in native mode
+(MuJoCo's own contacts) it stays inside as well. Step rejection stays on by default.
 """
 
 from __future__ import annotations
@@ -103,14 +104,29 @@ def test_thin_wire_stays_inside_at_a_65_degree_side_branch(side65_thin):
     assert s["timestep_s"] == 0.001 and s["simulated_seconds"] == pytest.approx(1.5)
 
 
-@pytest.mark.xfail(strict=True, reason="0.014-inch wire at 1 ms steps without step rejection: the tip's joints "
-                                       "swing in contact near the joint and a point is pushed through the side "
-                                       "branch's wall at step ~1257 (native mode too); see the module docstring")
-def test_thin_wire_without_step_rejection_stays_inside(side65_thin):
+def test_thin_wire_without_step_rejection_reaches_the_side_branch(side65_thin):
+    """The 0.014" wire at the scene's 1 ms step with step rejection off: it reaches the end of the
+    65-degree side branch (tip within max(2 mm, r) of it), never escapes, and no wire point sinks
+    deeper than 0.1 mm (the issue's bar, about half the wire radius) into the wall."""
     d, end = side65_thin
-    res = run_scenario(load_scene(d), target=end, mode="query", steps=1500, seed=0, drive=FAST,
+    res = run_scenario(load_scene(d), target=end, mode="query", steps=3000, seed=0, drive=FAST,
                        penalty=PenaltyParams(max_halvings=0))
-    assert not res.summary["escaped"], f"escaped at step {res.summary['steps']}"
+    s = res.summary
+    assert s["reached_target"], f"stopped ({s['stop_reason']}) at {s['progress_mm']:.1f} of {s['path_length_mm']:.1f} mm"
+    assert not s["escaped"] and s["max_excursion_mm"] <= 0.0
+    assert s["max_penetration_mm"] <= 0.1
+    assert s["refine"]["rejected_steps"] == 0
+
+
+def test_thin_wire_in_native_mode_stays_inside_at_a_65_degree_side_branch(side65_thin):
+    """The same wire and joint with MuJoCo's own contacts (native mode) at 1 ms for 3 s: no escape,
+    no wire axis point beyond the wall (it escaped at step 1477 with the old preset)."""
+    d, end = side65_thin
+    res = run_scenario(load_scene(d), target=end, mode="native", steps=3000, seed=0, drive=FAST)
+    s = res.summary
+    assert s["stop_reason"] != "unstable"
+    assert not s["escaped"], f"escaped at step {s['steps']}"
+    assert s["max_excursion_mm"] < s["wire"]["radius_mm"]
 
 
 def test_thin_wire_at_half_the_step_stays_inside(side65_thin):

@@ -60,7 +60,7 @@ class Anatomy:
 def population(data_dir, *, brava: int = 10) -> list[Anatomy]:
     """The benchmark's anatomies found under ``data_dir`` (``../shared/data``): ``brava`` BraVa
     trees (0.014" wire), the vmtk aorta (0.035"), CathSim's phantom (0.035") and the demo network
-    (0.035", one loop)."""
+    (a circle of Willis: 0.014", one loop)."""
     d = Path(data_dir)
     out = []
     trees = d / "brava-trees"
@@ -74,7 +74,7 @@ def population(data_dir, *, brava: int = 10) -> list[Anatomy]:
     f = d / "cathsim-low-tort" / "meshes" / "low_tort" / "visual.stl"
     if f.is_file():
         out.append(Anatomy("cathsim-phantom", "cathsim", str(f), "0.035"))
-    out.append(Anatomy("demo-network", "demo", "recon.examples.demo_graph", "0.035", loops=True))
+    out.append(Anatomy("demo-network", "demo", "recon.examples.demo_graph", "0.014", loops=True))
     return out
 
 
@@ -159,38 +159,18 @@ def navigation_targets(scene, *, wire_radius_mm: float, wire_length_mm: float, c
     return rows
 
 
-def _tip_and_wall_forces(arrays, n_points: int, tip_points: int, mode: str):
-    """Per step: the norm of the summed force on the tip's points, and the summed force norms on
-    all vessel-wall contacts (N)."""
-    from .harness import REGION_VESSEL
-
-    off = np.asarray(arrays["step_record_offset"], np.int64)
-    F = np.asarray(arrays["applied_force_n" if mode == "query" else "native_force_n"], float)
-    pt = np.asarray(arrays["point"], np.int64)
-    reg = np.asarray(arrays["region"])
-    nsteps = len(off) - 1
-    step_of = np.repeat(np.arange(nsteps), np.diff(off))
-    tip = pt >= n_points - tip_points
-    tipF = np.zeros((nsteps, 3))
-    np.add.at(tipF, step_of[tip], F[tip])
-    wall = np.zeros(nsteps)
-    v = reg == REGION_VESSEL
-    np.add.at(wall, step_of[v], np.linalg.norm(F[v], axis=1))
-    return np.linalg.norm(tipF, axis=1), wall
-
-
 def run_target(scene, target: dict, *, mode: str = "query", steps: int = 12000, tip: str | None = "auto",
                seed: int = 0, frame_png=None) -> dict:
     """Drive the scene's wire to ``target`` (a row of :func:`navigation_targets`) and measure the run
     (see the module docs). ``frame_png``: where to draw the last frame when the run fails."""
-    from .scenario import run_scenario, write_frames_png
+    from .scenario import _render_matplotlib, run_scenario, tip_and_wall_forces
 
     t0 = time.perf_counter()
     res = run_scenario(scene, target=int(target["node"]), mode=mode, steps=steps, seed=seed, tip=tip, frame_every=50)
     s = res.summary
     a = res.arrays
     path = res.path
-    tipF, wallF = _tip_and_wall_forces(a, s["wire"]["points"], 2 * s["wire"]["tip_segments"] + 1, mode)
+    tipF, wallF = tip_and_wall_forces(a, s["wire"]["points"], 2 * s["wire"]["tip_segments"] + 1, mode)
     tip_final = np.asarray(s["tip_final_mm"], float)
     r_t = float(path.radius_at(path.length_mm))
     gap = float(np.linalg.norm(tip_final - path.target))
@@ -223,8 +203,11 @@ def run_target(scene, target: dict, *, mode: str = "query", steps: int = 12000, 
     if not reached:
         row["cause"] = failure_cause(row)
         if frame_png is not None:
-            try:
-                write_frames_png(res, frame_png, n_frames=1)
+            try:   # matplotlib: no GL context in a worker process
+                from PIL import Image
+
+                img = _render_matplotlib(res, np.array([len(res.frames_qpos) - 1]), (640, 480))
+                Image.fromarray(img).save(frame_png)
                 row["frame_png"] = str(frame_png)
             except Exception as e:  # noqa: BLE001 (a picture is a bonus)
                 row["frame_png"] = f"not drawn: {type(e).__name__}"

@@ -1093,7 +1093,8 @@ class Driver:
             if wrong or self.steps - st.best_step > p.stuck_window_steps:
                 self._recover(s, r_loc, "wrong_turn" if wrong else "stall", b_tip)
         elif st.phase == "retract":
-            if s <= st.retract_to or self.steps - st.best_step > 4 * p.stuck_window_steps:
+            # back far enough, or pulled for a stall window (a bowed wire straightens before its tip moves)
+            if s <= st.retract_to or self.steps - st.best_step > p.stuck_window_steps:
                 st.phase = "advance"
                 st.best_step = self.steps
                 st.s_best = s

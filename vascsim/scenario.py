@@ -33,7 +33,7 @@ import numpy as np
 
 from recon.errors import InputError
 
-__all__ = ["Scene", "load_scene", "run_scenario", "reshape_wire", "RunResult", "write_run", "write_run_usd", "write_frames_png"]
+__all__ = ["Scene", "load_scene", "run_scenario", "reshape_wire", "tip_and_wall_forces", "RunResult", "write_run", "write_run_usd", "write_frames_png"]
 
 MM = 1e-3
 
@@ -120,7 +120,7 @@ _OPT_FIELDS = ("timestep", "integrator", "solver", "iterations", "ls_iterations"
                "disableflags", "enableflags", "noslip_iterations", "noslip_tolerance")
 
 
-def lean_model(scene: Scene, *, check_steps: int = 60):
+def lean_model(scene: Scene, *, check_steps: int = 60, wire=None):
     """A model with only the scene's wire, its options and its sites (no vessel geoms), for the
     ``query`` mode, where MuJoCo needs no wall geometry; or None when it cannot be made the same.
 
@@ -130,7 +130,8 @@ def lean_model(scene: Scene, *, check_steps: int = 60):
     the scene's wire base; its mass, joint, actuator and geom parameters are then copied from the
     scene's model (they agree to rounding), and it is accepted only if ``check_steps`` steps of a
     push and a turn give the same joint positions (1e-9) as the scene with its contacts switched
-    off.
+    off. ``wire`` (a :class:`scenes.guidewire.WireParams`): that wire instead of the scene's, at the
+    same mount (another diameter or length too; then nothing is copied or compared).
     """
     import dataclasses
 
@@ -139,14 +140,16 @@ def lean_model(scene: Scene, *, check_steps: int = 60):
     from scenes.guidewire import WireParams, guidewire_spec
 
     full = scene.model
-    w = (scene.report or {}).get("wire")
-    if not w:
-        return None
-    try:
-        names = {f.name for f in dataclasses.fields(WireParams)}
-        wire = WireParams(**{k: v for k, v in w.items() if k in names})
-    except (TypeError, InputError):
-        return None
+    own = wire is None
+    if own:
+        w = (scene.report or {}).get("wire")
+        if not w:
+            return None
+        try:
+            names = {f.name for f in dataclasses.fields(WireParams)}
+            wire = WireParams(**{k: v for k, v in w.items() if k in names})
+        except (TypeError, InputError):
+            return None
     base = mujoco.mj_name2id(full, mujoco.mjtObj.mjOBJ_BODY, "wire/wire_base")
     if base < 0 or full.body_parentid[base] != 0:
         return None
@@ -169,13 +172,24 @@ def lean_model(scene: Scene, *, check_steps: int = 60):
         mujoco.mju_mat2Quat(q, d.site_xmat[sid])
         spec.worldbody.add_site(name=name, pos=d.site_xpos[sid].tolist(), quat=q.tolist(),
                                 size=full.site_size[sid].tolist())
-    frame = spec.worldbody.add_frame(name="wire_mount", pos=full.body_pos[base].tolist(),
+    pos = np.array(full.body_pos[base], float)
+    if not own:
+        # the tip where the scene's wire has its tip (the mount slides back along the wire's axis
+        # by the difference of the lengths and insertions)
+        L0 = float(((scene.report or {}).get("wire") or {}).get("length_mm", wire.length_mm))
+        i0 = float(((scene.report or {}).get("wire") or {}).get("insert_mm", wire.insert_mm))
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, np.asarray(full.body_quat[base], float))
+        pos += ((L0 - i0) - (wire.length_mm - wire.insert_mm)) * 1e-3 * R.reshape(3, 3)[:, 2]
+    frame = spec.worldbody.add_frame(name="wire_mount", pos=pos.tolist(),
                                      quat=full.body_quat[base].tolist())
     spec.attach(guidewire_spec(wire, tip_contact=wire_tip_contact(full)), frame=frame, prefix="wire/")
     try:
         lean = spec.compile()
     except Exception:  # noqa: BLE001 (the wire module changed: use the full scene)
         return None
+    if not own:
+        return lean
     if not _copy_wire_parameters(full, lean):
         return None
     # the same dynamics: push both (the scene without contacts) and compare
@@ -297,6 +311,26 @@ def reshape_wire(model, wire, *, prefix: str = "wire/") -> None:
         model.actuator_ctrlrange[a] = [-wire.push_speed_max_m_s, wire.push_speed_max_m_s]
 
 
+def tip_and_wall_forces(arrays, n_points: int, tip_points: int, mode: str):
+    """Per step: the norm of the summed force on the tip's points, and the summed force norms on
+    all vessel-wall contacts (N)."""
+    from .harness import REGION_VESSEL
+
+    off = np.asarray(arrays["step_record_offset"], np.int64)
+    F = np.asarray(arrays["applied_force_n" if mode == "query" else "native_force_n"], float)
+    pt = np.asarray(arrays["point"], np.int64)
+    reg = np.asarray(arrays["region"])
+    nsteps = len(off) - 1
+    step_of = np.repeat(np.arange(nsteps), np.diff(off))
+    tip = pt >= n_points - tip_points
+    tipF = np.zeros((nsteps, 3))
+    np.add.at(tipF, step_of[tip], F[tip])
+    wall = np.zeros(nsteps)
+    v = reg == REGION_VESSEL
+    np.add.at(wall, step_of[v], np.linalg.norm(F[v], axis=1))
+    return np.linalg.norm(tipF, axis=1), wall
+
+
 @dataclass
 class RunResult:
     summary: dict
@@ -337,7 +371,21 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
     drive = drive or DriveParams()
     penalty = penalty or PenaltyParams()
     model = None
-    if lean and mode == "query":   # the wall geoms are switched off anyway: step the wire alone
+    if wire is not None:
+        from scenes.guidewire import wire_preset
+
+        wire = wire_preset(wire)
+        sw = (scene.report or {}).get("wire") or {}
+        same = (abs(float(sw.get("outer_diameter_mm", -1)) - wire.outer_diameter_mm) < 1e-6
+                and abs(float(sw.get("length_mm", -1)) - wire.length_mm) < 1e-6 and int(sw.get("segments", -1)) == wire.segments)
+        if not same:
+            if mode != "query":
+                raise InputError(f"wire {wire.name}: the scene was built with the {sw.get('name', 'other')} wire; another "
+                                 f"diameter or length runs in query mode only (or build the scene with --wire {wire.name})")
+            model = lean_model(scene, wire=wire)
+            if model is None:
+                raise InputError(f"wire {wire.name}: cannot mount it in scene {scene.path}")
+    if model is None and lean and mode == "query":   # the wall geoms are switched off anyway: step the wire alone
         if scene.lean is None:
             scene.lean = lean_model(scene) or False
         if scene.lean is not False:
@@ -359,11 +407,12 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
     path = plan_path(scene.graph, scene.lumen, inlet_node=scene.inlet_node, target=target, polylines=polys,
                      cache=plan_cache)
     tip_used = None
-    if wire is not None or tip is not None:
-        from scenes.guidewire import WireParams, tip_shape, wire_preset
+    w_rep = (scene.report or {}).get("wire") or {}
+    if wire is not None or (tip is not None and (w_rep or tip != "auto")):
+        from scenes.guidewire import WireParams, tip_shape, wire_preset  # noqa: F811
 
         if wire is None:
-            w = (scene.report or {}).get("wire") or {}
+            w = w_rep
             names = {f.name for f in dataclasses.fields(WireParams)}
             try:
                 wire = WireParams(**{k: v for k, v in w.items() if k in names})
@@ -431,6 +480,8 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
     ex = arrays["step_max_excursion_mm"]
     tip = arrays["step_tip_mm"]
     reachable = [{"node": nd, "path_length_mm": round(L, 3)} for nd, L in reach]
+    tipF, wallF = tip_and_wall_forces(arrays, mon.n_points, 2 * drv.n_tip + 1, mode)
+    travel = float(np.linalg.norm(np.diff(tip, axis=0), axis=1).sum()) if len(tip) > 1 else 0.0
     summary = {
         "steps": int(n),
         "simulated_seconds": round(n * float(model.opt.timestep), 6),
@@ -459,7 +510,16 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
         "inlet_node": scene.inlet_node,
         "reachable_ends": reachable,
         "tip_final_mm": np.round(tip[-1], 4).tolist() if len(tip) else None,
-        "tip_travel_mm": round(float(np.linalg.norm(np.diff(tip, axis=0), axis=1).sum()) if len(tip) > 1 else 0.0, 4),
+        "tip_travel_mm": round(travel, 4),
+        # the tip's path over the route's length (1: straight in), and the wall forces (N): on the
+        # shaped tip (the norm of their sum per step; mean over the steps it touches) and on the
+        # whole wire (the sum of the norms per step; mean over the steps with contact)
+        "path_ratio": round(travel / max(path.length_mm, 1e-9), 4),
+        "target_gap_mm": round(float(np.linalg.norm(tip[-1] - path.target)) if len(tip) else float("nan"), 4),
+        "tip_force_max_n": round(float(tipF.max()) if len(tipF) else 0.0, 5),
+        "tip_force_mean_n": round(float(tipF[tipF > 0].mean()) if (tipF > 0).any() else 0.0, 5),
+        "wall_force_max_n": round(float(wallF.max()) if len(wallF) else 0.0, 5),
+        "wall_force_mean_n": round(float(wallF[wallF > 0].mean()) if (wallF > 0).any() else 0.0, 5),
         "retries": int(drv.state.retries),
         "route_switches": int(drv.switches),
         "recoveries": list(drv.events),
@@ -474,6 +534,7 @@ def run_scenario(scene, *, target=None, mode: str = "query", steps: int = 4000, 
         "points_per_query": int(mon.n_points),
         "point_queries_per_second": round(mon.queries * mon.n_points / max(wall, 1e-9), 1),
         "tip_shape": tip_used,
+        "wire_name": wire.name if wire is not None else ((scene.report or {}).get("wire") or {}).get("name"),
         "wire": {"radius_mm": wire_r, "length_mm": round(wire_len, 4), "segments": int(mon.chain.n),
                  "points": int(mon.n_points), "tip_segments": int(drv.n_tip)},
         "timestep_s": float(model.opt.timestep),

@@ -25,6 +25,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--geometry", choices=("capsules", "mesh"), default="capsules",
                         help="vessel geometry of the queries: lumen proxy union (default) or the smooth surface")
     parser.add_argument("--push-speed-m-s", type=float, default=None, help="insertion speed (default 0.03 m/s)")
+    parser.add_argument("--wire", default=None,
+                        help="run this wire preset (0.014, 0.018, 0.035) instead of the scene's; another diameter or "
+                             "length runs in query mode only")
+    parser.add_argument("--tip", default="auto",
+                        help="tip shape: auto (chosen for the route's sharpest turn, default), angled45, angled60, "
+                             "angled90, angled<deg>, J, straight, or scene (the scene's wire as built)")
     parser.add_argument("--device", default="cpu", help="warp device of the queries (default cpu)")
     parser.add_argument("--no-png", action="store_true", help="skip the frame strip")
     parser.add_argument("--no-usd", action="store_true", help="skip run.usda")
@@ -50,9 +56,15 @@ def run(args) -> int:
         drive = replace(drive, push_speed_m_s=args.push_speed_m_s)
     scene = load_scene(args.scene_dir, device=args.device)
     with staged_output_dir(args.out, force=args.force) as tmp:
+        tip = None if str(args.tip).lower() == "scene" else args.tip
         res = run_scenario(scene, target=args.target, mode=args.mode, steps=args.steps, seed=args.seed,
-                           geometry=args.geometry, drive=drive)
+                           geometry=args.geometry, drive=drive, wire=args.wire, tip=tip)
         s = write_run(res, tmp, png=not args.no_png, usd=not args.no_usd)
+    ok = "reached" if s["reached_target"] else "NOT reached"
+    print(f"vascsim harness: target {s['target']} {ok} ({s['stop_reason']}, tip {s['target_gap_mm']:.1f} mm from it); "
+          f"path ratio {s['path_ratio']:.2f}; tip force max {s['tip_force_max_n']:.3f} N, mean {s['tip_force_mean_n']:.3f} N "
+          f"(wire {s['wire_name']}, tip {s['tip_shape'] or 'as built'}; {s['retries']} retries, "
+          f"{s['route_switches']} route switches)", file=sys.stderr)
     print(f"vascsim harness: {s['mode']} mode, target {s['target']}: {s['stop_reason']} after {s['steps']} steps "
           f"({s['simulated_seconds']:.3f} s simulated in {s['wall_seconds']:.2f} s, {s['steps_per_second']:.0f} steps/s); "
           f"progress {s['progress_mm']:.1f}/{s['path_length_mm']:.1f} mm; wall penetration max "
