@@ -25,10 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from recon.errors import InputError
+from recon.units import M_PER_MM, MM_PER_M
 
 from .guidewire import WireParams, wire_preset
 from ._geometry import segment_parameter
-from .mjcf import MM, PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, obj_bytes, write_mjcf
+from .mjcf import PART_ELEMENTS, Inlet, SceneOptions, build_mjcf_spec, obj_bytes, write_mjcf
 from .proxies import (ProxyParams, centerline_sections, densify_sections, junction_sections, lumen_deviation,
                       lumen_proxies, refine_sections, ring_points, wall_proxies, wall_radius)
 
@@ -287,7 +288,7 @@ def assemble_scene(graph, surface=None, *, wire="0.035", params: SceneParams = S
                            part_elements=params.mjcf_part_elements, sheath_length_mm=params.sheath_length_mm)
     secs["mjcf_spec"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    spec.assets = {MESH_FILE: obj_bytes(V * MM, F)}
+    spec.assets = {MESH_FILE: obj_bytes(V * M_PER_MM, F)}
     model = spec.compile()
     secs["compile"] = time.perf_counter() - t0
     report["model"] = {"ngeom": int(model.ngeom), "nbody": int(model.nbody), "nv": int(model.nv), "nu": int(model.nu),
@@ -439,7 +440,7 @@ def wire_points_mm(model, data, prefix="wire/"):
            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i).startswith(prefix)]
     pts = data.xpos[ids]
     tip = data.site_xpos[model.site(f"{prefix}wire_tip").id]
-    return np.vstack([pts, tip[None]]) * 1e3
+    return np.vstack([pts, tip[None]]) * MM_PER_M
 
 
 def _final_name(out: Path) -> str:
@@ -539,7 +540,7 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
     mujoco.mj_forward(model, data)
     tip0 = data.site_xpos[model.site("wire/wire_tip").id].copy()
     dist = path_distances(graph, lumen, inlet.node) if graph is not None else None
-    path0 = tip_progress(tip0 * 1e3, lumen, dist) if dist is not None else None
+    path0 = tip_progress(tip0 * MM_PER_M, lumen, dist) if dist is not None else None
     q0 = float(data.qpos[push_q])
     elapsed = 0.0
     stable = True
@@ -565,7 +566,7 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
         ax = (pts - p_in) @ t
         radial = np.linalg.norm((pts - p_in) - ax[:, None] * t, axis=1)
         # not yet pushed in: in the sheath or outside the patient
-        proximal = arc0 + 1e3 * float(data.qpos[push_q]) < 0
+        proximal = arc0 + MM_PER_M * float(data.qpos[push_q]) < 0
         # the sheath: before the inlet plane and near its axis (a vessel may curve back behind it)
         sheath = proximal | ((ax <= 0) & (radial <= 3.0 * inlet.radius))
         inside = ~sheath
@@ -585,17 +586,17 @@ def push_check(model, lumen, inlet: Inlet, wire: WireParams, *, steps=1000, spee
             worst_sheath = max(worst_sheath, float((radial[sheath] - inlet.radius).max()))
     tip1 = data.site_xpos[model.site("wire/wire_tip").id]
     rad = 0.5 * wire.outer_diameter_mm
-    pushed = (float(data.qpos[push_q]) - q0) * 1e3
+    pushed = (float(data.qpos[push_q]) - q0) * MM_PER_M
     progress = {}
     if dist is not None and np.all(np.isfinite(tip1)):
-        path = tip_progress(tip1 * 1e3, lumen, dist) - path0
+        path = tip_progress(tip1 * MM_PER_M, lumen, dist) - path0
         progress = {"tip_path_mm": round(path, 3),
                     "tip_path_per_push": round(path / pushed, 3) if pushed > 1e-6 else None}
     return {"steps": done, "steps_per_second": round(done / max(elapsed, 1e-9), 1),
             "simulated_seconds": round(done * model.opt.timestep, 4),
             "push_speed_m_s": speed_m_s, "pushed_mm": round(pushed, 3), **progress,
-            "tip_advance_mm": round(float((tip1 - tip0) @ t) * 1e3, 3),
-            "tip_travel_mm": round(float(np.linalg.norm(tip1 - tip0)) * 1e3, 3),
+            "tip_advance_mm": round(float((tip1 - tip0) @ t) * MM_PER_M, 3),
+            "tip_travel_mm": round(float(np.linalg.norm(tip1 - tip0)) * MM_PER_M, 3),
             "max_excursion_mm": round(worst, 4), "max_excursion_sheath_mm": round(worst_sheath, 4),
             "stable": stable, "inside": bool(stable and worst <= rad), "tolerance_mm": rad,
             "outside_through_outlet": left} | ({"error": error} if error else {})

@@ -67,6 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from recon.errors import InputError
+from recon.units import M_PER_MM
 
 from ._geometry import quat_z_to
 from .guidewire import WireParams, guidewire_spec
@@ -76,7 +77,6 @@ __all__ = ["SceneOptions", "Inlet", "build_mjcf_spec", "write_mjcf", "compare_mo
            "GEOM_USER", "WALL_GROUP", "LUMEN_GROUP", "SURFACE_GROUP", "WALL_PRIORITY", "TIP_PRIORITY",
            "tip_contact", "wall_condim"]
 
-MM = 1e-3
 SURFACE_GROUP, WALL_GROUP, LUMEN_GROUP = 0, 3, 4
 WALL_CONTYPE, WALL_CONAFFINITY = 2, 1       # collides with the wire (contype 1, conaffinity 2) only
 WALL_PRIORITY = 1                           # above the wire's 0: wall contact parameters apply as set
@@ -173,7 +173,7 @@ def tip_contact(options: SceneOptions, wire: WireParams) -> dict | None:
     if wire.tip_friction is None:
         return None
     return {"priority": TIP_PRIORITY, "solref": [options.contact_timeconst_s, options.contact_dampratio],
-            "solimp": options.wall_solimp(0.5 * wire.outer_diameter_mm * MM)}
+            "solimp": options.wall_solimp(0.5 * wire.outer_diameter_mm * M_PER_MM)}
 
 
 def wall_condim(friction: float) -> int:
@@ -321,7 +321,7 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.65, 0.65, 0.65]
     spec.visual.rgba.haze = [0.15, 0.18, 0.22, 1.0]
-    wire_r = 0.5 * (wire.outer_diameter_mm if wire else 0.5) * MM
+    wire_r = 0.5 * (wire.outer_diameter_mm if wire else 0.5) * M_PER_MM
     solimp = options.wall_solimp(wire_r)
     solref = [options.contact_timeconst_s, options.contact_dampratio]
     # the walls outrank the wire (geom priority), so a contact takes the walls' solref/solimp
@@ -353,12 +353,12 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     def capsule(name, a, b, r, user, info, group, material, collide, body=None, frame=None):
         """Add a capsule from world points ``a``-``b`` (mm) to ``body``, in the body's ``frame``
         (origin (3,) m, rotation (3, 3)) when given."""
-        a = np.asarray(a, float) * MM
-        b = np.asarray(b, float) * MM
+        a = np.asarray(a, float) * M_PER_MM
+        b = np.asarray(b, float) * M_PER_MM
         if frame is not None:
             o, rot = frame
             a, b = rot.T @ (a - o), rot.T @ (b - o)
-        kw = dict(size=[r * MM, 0, 0], group=group, material=material, userdata=user, info=info,
+        kw = dict(size=[r * M_PER_MM, 0, 0], group=group, material=material, userdata=user, info=info,
                   mass=0)
         if name is not None:
             kw["name"] = name
@@ -376,8 +376,8 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     def aligned_body(parent, pts_a, pts_b, info):
         """A static child body whose z axis follows the mean direction of the capsules (so
         their bounding boxes in the body frame, which MuJoCo's midphase prunes with, are tight)."""
-        A = np.asarray(pts_a, float) * MM
-        B = np.asarray(pts_b, float) * MM
+        A = np.asarray(pts_a, float) * M_PER_MM
+        B = np.asarray(pts_b, float) * M_PER_MM
         d = (B - A)
         if len(d) > 1:
             # the principal direction of the capsule axes (sign-free)
@@ -447,16 +447,16 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
     frames = [vessel.add_frame(name=f"vessel_part{k}") for k in range(len(parts))]
 
     for node, e in sorted((ends or {}).items()):
-        spec.worldbody.add_site(name=f"end_{node}", pos=(np.asarray(e["point"]) * MM).tolist(),
-                                quat=_frame_quat(e["tangent"]), size=_site_size(0.2 * float(e.get("radius", 1.0)) * MM),
+        spec.worldbody.add_site(name=f"end_{node}", pos=(np.asarray(e["point"]) * M_PER_MM).tolist(),
+                                quat=_frame_quat(e["tangent"]), size=_site_size(0.2 * float(e.get("radius", 1.0)) * M_PER_MM),
                                 rgba=[0.1, 0.8, 0.2, 0.8],
                                 info=f"vessel end node={node} branch={e.get('branch')} role={e.get('role')}")
 
     if inlet is not None:
         t = np.asarray(inlet.tangent, float)
         t = t / np.linalg.norm(t)
-        spec.worldbody.add_site(name="inlet", pos=(np.asarray(inlet.point) * MM).tolist(), quat=_frame_quat(t),
-                                size=_site_size(0.2 * inlet.radius * MM), rgba=[0.1, 0.3, 1.0, 0.8],
+        spec.worldbody.add_site(name="inlet", pos=(np.asarray(inlet.point) * M_PER_MM).tolist(), quat=_frame_quat(t),
+                                size=_site_size(0.2 * inlet.radius * M_PER_MM), rgba=[0.1, 0.3, 1.0, 0.8],
                                 info=f"inlet node={inlet.node} branch={inlet.branch}")
         L = sheath_length_mm if sheath_length_mm is not None else _sheath_length(wire, inlet)
         rp = np.asarray(inlet.ring_points, float)
@@ -471,11 +471,11 @@ def build_mjcf_spec(*, lumen: LumenProxies, walls: WallProxies, surface_vertices
         t = np.asarray(inlet.tangent, float)
         t = t / np.linalg.norm(t)
         base = np.asarray(inlet.point, float) - (wire.length_mm - wire.insert_mm) * t
-        frame = spec.worldbody.add_frame(name="wire_mount", pos=(base * MM).tolist(), quat=_frame_quat(t))
+        frame = spec.worldbody.add_frame(name="wire_mount", pos=(base * M_PER_MM).tolist(), quat=_frame_quat(t))
         spec.attach(guidewire_spec(wire, tip_contact=tip_contact(options, wire)), frame=frame, prefix="wire/")
 
     if surface_vertices is not None and len(surface_vertices):
-        _add_overview_camera(spec, np.asarray(surface_vertices, float) * MM)
+        _add_overview_camera(spec, np.asarray(surface_vertices, float) * M_PER_MM)
     if parts:
         # the XML of the scene without its parts, and of each part, before they are attached
         # (MuJoCo cannot write a child spec attached by reference)
@@ -570,7 +570,7 @@ def write_mjcf(spec, out_dir, *, surface_vertices=None, surface_faces=None,
     out_dir = Path(out_dir)
     (out_dir / "assets").mkdir(parents=True, exist_ok=True)
     if surface_vertices is not None:
-        write_obj(out_dir / "assets" / mesh_name, np.asarray(surface_vertices, float) * MM,
+        write_obj(out_dir / "assets" / mesh_name, np.asarray(surface_vertices, float) * M_PER_MM,
                   np.asarray(surface_faces, np.int64))
     spec.modelfiledir = str(out_dir)
     model = spec.compile()

@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.units import M_PER_MM
+
 from ._geometry import quat_z_to
 from .proxies import DOME_SOURCE, DOME_TARGET, PATCH, RING
 
 __all__ = ["build_stage", "write_stage", "validate_stage", "stage_digest"]
-
-MM = 1e-3
 
 
 def _vec3f_array(a):
@@ -206,7 +206,7 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
             lvl = levels[0] if nm == "limit" else levels[int(nm[1:])]
             vs.SetVariantSelection(nm)
             with vs.GetVariantEditContext():
-                pts = np.asarray(lvl.vertices, float) * MM
+                pts = np.asarray(lvl.vertices, float) * M_PER_MM
                 mesh.CreatePointsAttr(_vec3f_array(pts))
                 mesh.CreateFaceVertexCountsAttr(_int_array(lvl.counts))
                 mesh.CreateFaceVertexIndicesAttr(_int_array(lvl.indices))
@@ -227,12 +227,12 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
         c = UsdGeom.BasisCurves.Define(stage, f"/World/Vessel/Centerlines/branch_{_tok(bid)}")
         c.CreateTypeAttr(UsdGeom.Tokens.linear)
         c.CreateCurveVertexCountsAttr([len(b.points)])
-        pts = np.asarray(b.points, float) * MM
+        pts = np.asarray(b.points, float) * M_PER_MM
         c.CreatePointsAttr(_vec3f_array(pts))
-        c.CreateWidthsAttr(np.asarray(2.0 * b.radii * MM, np.float32).tolist())
+        c.CreateWidthsAttr(np.asarray(2.0 * b.radii * M_PER_MM, np.float32).tolist())
         c.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
-        lo = pts.min(axis=0) - b.radii.max() * MM
-        hi = pts.max(axis=0) + b.radii.max() * MM
+        lo = pts.min(axis=0) - b.radii.max() * M_PER_MM
+        hi = pts.max(axis=0) + b.radii.max() * M_PER_MM
         c.CreateExtentAttr([Gf.Vec3f(*lo), Gf.Vec3f(*hi)])
         c.CreatePurposeAttr(UsdGeom.Tokens.guide)
         p = c.GetPrim()
@@ -243,7 +243,7 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
     I, F = Sdf.ValueTypeNames.Int, Sdf.ValueTypeNames.Double
     # ---------------------------------------------------------------- lumen proxies
     _capsules(stage, "/World/Vessel/Lumen", [f"lumen_b{_tok(b)}_s{int(s)}" for b, s in zip(lumen.branch, lumen.segment)],
-              lumen.p0 * MM, lumen.p1 * MM, 0.5 * (lumen.r0 + lumen.r1) * MM,
+              lumen.p0 * M_PER_MM, lumen.p1 * M_PER_MM, 0.5 * (lumen.r0 + lumen.r1) * M_PER_MM,
               {"branch": (lumen.branch, _id_type(wide)), "segment": (lumen.segment, I),
                "s0": (lumen.s0, F), "s1": (lumen.s1, F), "r0": (lumen.r0, F), "r1": (lumen.r1, F)},
               purpose=UsdGeom.Tokens.guide, color=(0.25, 0.55, 0.95))
@@ -251,7 +251,7 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
     tag = {RING: "r", DOME_TARGET: "dt", DOME_SOURCE: "ds", PATCH: "pt"}
     wnames = [f"wall_b{_tok(b)}_s{int(s)}_{tag[int(k)]}{int(r)}" + (f"_l{int(lv)}" if int(k) != RING else "") + f"_p{int(pc)}"
               for b, s, k, r, lv, pc in zip(walls.branch, walls.segment, walls.kind, walls.ring, walls.level, walls.piece)]
-    _capsules(stage, "/World/Vessel/Walls", wnames, walls.p0 * MM, walls.p1 * MM, walls.radius * MM,
+    _capsules(stage, "/World/Vessel/Walls", wnames, walls.p0 * M_PER_MM, walls.p1 * M_PER_MM, walls.radius * M_PER_MM,
               {"branch": (walls.branch, _id_type(wide)), "segment": (walls.segment, I), "ring": (walls.ring, I),
                "piece": (walls.piece, I), "kind": (walls.kind, I), "level": (walls.level, I)},
               collider=True, color=(0.95, 0.75, 0.55), material=mat)
@@ -265,13 +265,13 @@ def build_stage(*, surface, graph, lumen, walls, inlet=None, wire=None, ends=Non
         L = _sheath_length(wire, inlet)
         rp = np.asarray(inlet.ring_points, float)
         k = len(rp)
-        _capsules(stage, "/World/Vessel/Sheath", [f"sheath_r{i}" for i in range(k)], (rp - L * t) * MM, rp * MM,
-                  np.full(k, inlet.wall_radius * MM), {"ring": (np.arange(k), I)}, collider=True,
+        _capsules(stage, "/World/Vessel/Sheath", [f"sheath_r{i}" for i in range(k)], (rp - L * t) * M_PER_MM, rp * M_PER_MM,
+                  np.full(k, inlet.wall_radius * M_PER_MM), {"ring": (np.arange(k), I)}, collider=True,
                   color=(0.6, 0.6, 0.65), material=mat)
-        _site(stage, "/World/Vessel/Sites/inlet", inlet.point * MM, t, {"node": int(inlet.node), "branch": int(inlet.branch)},
+        _site(stage, "/World/Vessel/Sites/inlet", inlet.point * M_PER_MM, t, {"node": int(inlet.node), "branch": int(inlet.branch)},
               "inlet", _id_type(wide))
     for node, e in sorted((ends or {}).items()):
-        _site(stage, f"/World/Vessel/Sites/end_{_tok(node)}", np.asarray(e["point"]) * MM, e["tangent"],
+        _site(stage, f"/World/Vessel/Sites/end_{_tok(node)}", np.asarray(e["point"]) * M_PER_MM, e["tangent"],
               {"node": int(node), "branch": int(e["branch"])}, e.get("role", "end"), _id_type(wide))
 
     if wire is not None and inlet is not None:
@@ -300,9 +300,9 @@ def _guidewire(stage, wire, inlet):
     t /= np.linalg.norm(t)
     q = quat_z_to(t[None])[0]
     rot = Gf.Quatf(*map(float, q))
-    l = wire.segment_length_mm * MM
-    rad = 0.5 * wire.outer_diameter_mm * MM
-    base = (np.asarray(inlet.point, float) - (wire.length_mm - wire.insert_mm) * t) * MM
+    l = wire.segment_length_mm * M_PER_MM
+    rad = 0.5 * wire.outer_diameter_mm * M_PER_MM
+    base = (np.asarray(inlet.point, float) - (wire.length_mm - wire.insert_mm) * t) * M_PER_MM
     root = UsdGeom.Xform.Define(stage, "/World/Guidewire").GetPrim()
     UsdPhysics.ArticulationRootAPI.Apply(root)
     for k, v in (("outerDiameterMm", wire.outer_diameter_mm), ("lengthMm", wire.length_mm),
@@ -367,8 +367,8 @@ def _guidewire(stage, wire, inlet):
     push = UsdPhysics.PrismaticJoint.Define(stage, "/World/Guidewire/joints/push")
     joint_frames(push, None, carriage, base)
     push.CreateAxisAttr(UsdGeom.Tokens.z)
-    push.CreateLowerLimitAttr(float(-wire.length_mm * MM))
-    push.CreateUpperLimitAttr(float(wire.length_mm * MM))
+    push.CreateLowerLimitAttr(float(-wire.length_mm * M_PER_MM))
+    push.CreateUpperLimitAttr(float(wire.length_mm * M_PER_MM))
     d = UsdPhysics.DriveAPI.Apply(push.GetPrim(), "linear")
     d.CreateTypeAttr("force")
     d.CreateTargetVelocityAttr(0.0)
