@@ -17,7 +17,6 @@
 from __future__ import annotations
 
 import copy
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -355,6 +354,7 @@ def _write_scene(scene: Scene, out: Path, formats: tuple) -> dict:
 
     # ---------------------------------------------------------------- vessel.npz + graph.json
     from recon._files import atomic_path, atomic_write_text
+    from recon._json import dumps
     from recon.graph_io import write_graph
 
     with atomic_path(out / "vessel.npz") as tmp:
@@ -416,20 +416,8 @@ def _write_scene(scene: Scene, out: Path, formats: tuple) -> dict:
         files.update(paths)
     secs["write"] = round(time.perf_counter() - t_all, 4)
     secs["total"] = round(secs.get("assemble", 0.0) + secs["write"], 4)
-    atomic_write_text(out / "scene_report.json", json.dumps(report, indent=1, default=_json_default))
+    atomic_write_text(out / "scene_report.json", dumps(report))
     return report
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (set, tuple)):
-        return list(o)
-    return str(o)
 
 
 def wire_points_mm(model, data, prefix="wire/"):

@@ -950,9 +950,13 @@ BAND_B = wp.constant(8)
 
 
 @wp.func
-def band_lookup(p: wp.vec3, band_lo: wp.vec3, band_h: float, band_bdims: wp.vec3i,
-                block_table: wp.array(dtype=wp.int32), cell_range: wp.array(dtype=wp.vec2i)):
+def band_lookup(p: wp.vec3, band: Band):
     """(start, count, centre, slot) of the band cell holding ``p``; count 0 outside the band."""
+    band_lo = band.lo
+    band_h = band.h
+    band_bdims = band.bdims
+    block_table = band.block_table
+    cell_range = band.cell_range
     q = (p - band_lo) / band_h
     start = int(0)
     count = int(0)
@@ -1079,11 +1083,6 @@ def capsule_band_kernel(
     prim_s = geometry.prim_s
     prim_branch = geometry.prim_branch
     prim_segment = geometry.prim_segment
-    band_lo = band.lo
-    band_h = band.h
-    band_bdims = band.bdims
-    block_table = band.block_table
-    cell_range = band.cell_range
     cell_rest = band.cell_rest
     cand_idx = band.cand_idx
     cand_key = band.cand_key
@@ -1111,7 +1110,7 @@ def capsule_band_kernel(
     slot = int(-1)
     centre = wp.vec3(0.0)
     if is_finite3(p_in):
-        start, count, centre, slot = band_lookup(p, band_lo, band_h, band_bdims, block_table, cell_range)
+        start, count, centre, slot = band_lookup(p, band)
     done = bool(False)
     fmin = float(wp.inf)
     jmin = int(-1)
@@ -1213,11 +1212,6 @@ def mesh_band_kernel(
     prim_w = geometry.prim_w
     prim_s = geometry.prim_s
     prim_segment = geometry.prim_segment
-    band_lo = band.lo
-    band_h = band.h
-    band_bdims = band.bdims
-    block_table = band.block_table
-    cell_range = band.cell_range
     cell_rest = band.cell_rest
     cand_idx = band.cand_idx
     cand_key = band.cand_key
@@ -1245,7 +1239,7 @@ def mesh_band_kernel(
     slot = int(-1)
     centre = wp.vec3(0.0)
     if is_finite3(p_in):
-        start, count, centre, slot = band_lookup(p, band_lo, band_h, band_bdims, block_table, cell_range)
+        start, count, centre, slot = band_lookup(p, band)
     if count == 0:
         slot = wp.atomic_add(pend_count, chunk, 1)
         pend_list[pend_base + slot] = tid
