@@ -1035,6 +1035,8 @@ def _short_loop_bridges(obj: np.ndarray, bridges: np.ndarray, h, min_loop_mm: fl
         lo = np.maximum([s.start for s in sl] - reach, 0)
         hi = np.minimum([s.stop for s in sl] + reach, obj.shape)
         box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+        if np.prod(hi - lo) > 8_000_000:
+            continue          # too far round to measure cheaply (a very fine grid): kept
         bk = lab[box] == k
         o = obj[box]
         touch = ndi.binary_dilation(bk, structure=st) & o

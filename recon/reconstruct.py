@@ -396,7 +396,7 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
     if p.root_mm is not None:
         _check_root_in_volume(volume, p.root_mm)
     for s in p.seeds_mm:
-        _check_root_in_volume(volume, s, what="seed", margin_mm=float(volume.spacing.max()))
+        _check_root_in_volume(volume, s, what="seed", margin_mm=float(volume.spacing.max()), units=p.units)
     _init_warp_quietly()
     h = volume.spacing_zyx
     image = np.asarray(volume.array, dtype=np.float32)
@@ -526,7 +526,8 @@ def reconstruct(volume: Volume, params: ReconstructParams = ReconstructParams(),
 ROOT_MARGIN_MM = 20.0  # a root may lie this far outside the scanned box (an inlet at its border)
 
 
-def _check_root_in_volume(volume: Volume, root, *, what: str = "root", margin_mm: float = ROOT_MARGIN_MM) -> None:
+def _check_root_in_volume(volume: Volume, root, *, what: str = "root", margin_mm: float = ROOT_MARGIN_MM,
+                          units: str = "mm") -> None:
     """Refuse, before any work, a root point (ITK/LPS mm) farther than ``ROOT_MARGIN_MM`` outside
     the volume's box, saying when ``(-x, -y, z)`` (the point read as RAS) is inside it. The
     orientation stage checks the distance to the centerlines (``recon.orientation``)."""
@@ -547,6 +548,14 @@ def _check_root_in_volume(volume: Volume, root, *, what: str = "root", margin_mm
     q = np.asarray(root, float) * np.array([-1.0, -1.0, 1.0])
     if outside(q) <= margin_mm:
         msg += f"; it looks like RAS coordinates (3D Slicer): in LPS, --{what}={','.join(f'{v:g}' for v in q)}"
+    else:
+        from .units import to_mm_factor
+
+        f = to_mm_factor(units)
+        q = np.asarray(root, float) * f
+        if f != 1.0 and outside(q) <= margin_mm:
+            msg += (f"; it looks like {units}, the header's unit: points are in mm (the output frame), "
+                    f"--{what}={','.join(f'{v:g}' for v in q)}")
     raise InputError(msg)
 
 

@@ -97,6 +97,11 @@ def test_cli_seed_and_units(tmp_path, capsys):
                "--seed", "1,2"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--seed" in err[0]
+    # a seed typed in the header's unit (cm) is refused with the point in mm
+    far = Volume(vol.array, spacing=vol.spacing / 10.0, origin=(10.0, 10.0, 10.0))
+    with pytest.raises(InputError, match=r"looks like cm.*--seed=115,118,106"):
+        reconstruct(far, ReconstructParams(mesh_levels=None, device="cpu", units="cm",
+                                           seeds_mm=[(11.5, 11.8, 10.6)]))
 
 
 # ----------------------------------------------------------------------------- VMTK segment cells
