@@ -155,6 +155,51 @@ class VascularGraph:
         """Nodes of degree >= 3."""
         return [n for n, d in self.degrees().items() if d >= 3]
 
+    def shortest_paths(self, sources, *, lengths: dict | None = None, skip_branches=()):
+        """Shortest distances along the centerlines, either way along a branch (Dijkstra).
+
+        Parameters
+        ----------
+        sources : int, iterable of int, or dict node -> initial cost (mm)
+        lengths : dict branch id -> length (mm), optional
+            Default: each branch's polyline length.
+        skip_branches : branch ids not to travel through
+
+        Returns
+        -------
+        dist : dict node -> mm (reached nodes only)
+        prev : dict node -> (previous node, branch id) on a shortest path
+        """
+        import heapq
+
+        if isinstance(sources, dict):
+            dist = {int(n): float(c) for n, c in sources.items()}
+        elif isinstance(sources, (int, np.integer)):
+            dist = {int(sources): 0.0}
+        else:
+            dist = {int(n): 0.0 for n in sources}
+        skip = set(skip_branches)
+        adj: dict[int, list] = {n: [] for n in self.nodes}
+        for b in sorted(self.branches.values(), key=lambda b: b.id):
+            if b.id in skip or b.source == b.target:
+                continue
+            w = float(lengths[b.id]) if lengths is not None else b.length
+            adj[b.source].append((b.target, b.id, w))
+            adj[b.target].append((b.source, b.id, w))
+        prev: dict[int, tuple[int, int]] = {}
+        heap = sorted((d, n) for n, d in dist.items())
+        while heap:
+            d, u = heapq.heappop(heap)
+            if d > dist.get(u, np.inf):
+                continue
+            for v, bid, w in adj.get(u, ()):
+                nd = d + w
+                if nd < dist.get(v, np.inf) - 1e-12:
+                    dist[v] = nd
+                    prev[v] = (u, bid)
+                    heapq.heappush(heap, (nd, v))
+        return dist, prev
+
     def roots(self) -> list[int]:
         """Nodes with no incoming branch and at least one outgoing one."""
         has_in = {b.target for b in self.branches.values()}

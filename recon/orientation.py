@@ -18,24 +18,12 @@ Because every node's shortest-path predecessor points to it,
 
 from __future__ import annotations
 
-import heapq
-
 import numpy as np
 
 from .errors import GraphError, InputError
 from .graph import VascularGraph
 
 __all__ = ["orient_graph", "reverse_branches", "choose_roots"]
-
-
-def _adjacency(g: VascularGraph):
-    adj = {n: [] for n in g.nodes}
-    for b in g.branches.values():
-        if b.source == b.target:
-            continue
-        adj[b.source].append((b.target, b.length))
-        adj[b.target].append((b.source, b.length))
-    return adj
 
 
 def _end_radius(g: VascularGraph) -> dict[int, float]:
@@ -139,20 +127,7 @@ def orient_graph(graph: VascularGraph, *, root_point=None) -> tuple[VascularGrap
     if not g.branches:
         raise GraphError("the graph has no branches to orient")
     roots = choose_roots(g, root_point)
-    adj = _adjacency(g)
-    dist = {}
-    for r in roots.values():
-        heap = [(0.0, r)]
-        dist[r] = 0.0
-        while heap:
-            d, n = heapq.heappop(heap)
-            if d > dist.get(n, np.inf):
-                continue
-            for m, w in adj[n]:
-                nd = d + w
-                if nd < dist.get(m, np.inf):
-                    dist[m] = nd
-                    heapq.heappush(heap, (nd, m))
+    dist, _ = g.shortest_paths(list(roots.values()))
     flipped = []
     for bid, b in list(g.branches.items()):
         if b.source == b.target:

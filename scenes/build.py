@@ -445,26 +445,11 @@ def path_distances(graph, lumen, inlet_node) -> np.ndarray:
 
     Branch lengths are the proxies' arc lengths; the path may run against the flow (a wire
     pushed up a loop's far side)."""
-    import heapq
-
     length = {}
     for b, s1 in zip(lumen.branch.tolist(), lumen.s1.tolist()):
         length[b] = max(length.get(b, 0.0), s1)
-    adj = {}
-    for b, L in length.items():
-        br = graph.branches[b]
-        adj.setdefault(br.source, []).append((br.target, L))
-        adj.setdefault(br.target, []).append((br.source, L))
-    dist = {inlet_node: 0.0}
-    heap = [(0.0, inlet_node)]
-    while heap:
-        d, n = heapq.heappop(heap)
-        if d > dist.get(n, np.inf):
-            continue
-        for m, L in adj.get(n, ()):
-            if d + L < dist.get(m, np.inf):
-                dist[m] = d + L
-                heapq.heappush(heap, (d + L, m))
+    dist, _ = graph.shortest_paths(inlet_node, lengths={b: length.get(b, np.inf) for b in graph.branches},
+                                   skip_branches=[b for b in graph.branches if b not in length])
     src = np.array([dist.get(graph.branches[b].source, np.inf) for b in lumen.branch.tolist()])
     tgt = np.array([dist.get(graph.branches[b].target, np.inf) for b in lumen.branch.tolist()])
     L = np.array([length[b] for b in lumen.branch.tolist()])

@@ -177,3 +177,28 @@ def test_vmtk_centerlines_merge_into_a_y(shared_data):
     # the inlet (largest radius end) is the root of the flow
     root = g.roots()[0]
     assert len(g.out_branches(root)) == 1
+
+
+def test_shortest_paths_either_way_along_branches():
+    """A ring of four 10 mm branches with a 5 mm tail: distances go both ways round, against the
+    flow too; custom lengths and skipped branches change the answer as they should."""
+    import numpy as np
+
+    from recon.graph import VascularGraph
+
+    g = VascularGraph()
+    p = [np.array(v, float) for v in ([0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0], [-5, 0, 0])]
+    n = [g.add_node(x) for x in p]
+    for a, b in ((0, 1), (1, 2), (2, 3), (3, 0), (4, 0)):
+        g.add_branch(n[a], n[b], np.linspace(p[a], p[b], 6), 1.0)
+    g.validate()
+    dist, prev = g.shortest_paths(n[4])
+    assert dist[n[0]] == pytest.approx(5.0) and dist[n[1]] == pytest.approx(15.0)
+    assert dist[n[3]] == pytest.approx(15.0)            # against the flow of branch 3 -> 0
+    assert dist[n[2]] == pytest.approx(25.0)
+    node, bid = prev[n[2]]
+    assert node in (n[1], n[3])
+    ring = {b.id: b for b in g.branches.values()}
+    first = min(ring)
+    d2, _ = g.shortest_paths({n[0]: 1.0}, lengths={b: 1.0 for b in ring}, skip_branches=[first])
+    assert d2[n[1]] == pytest.approx(4.0)              # the long way round: 0 -> 3 -> 2 -> 1
