@@ -1,7 +1,7 @@
-"""Narrow-band candidate lists (vascsim._query_band): the band path answers as the BVH path and
+"""Narrow-band candidate lists (vascsim.query._band): the band path answers as the BVH path and
 as brute force, on every device; truncated lists and the small-batch path stay exact.
 
-The band path is exact by construction (vascsim._query_band docs); here it is compared with
+The band path is exact by construction (vascsim.query._band docs); here it is compared with
 ``VesselQuery(band=False)`` (the BVH path, itself checked against brute force in test_query.py)
 and with the NumPy references of test_query.py. Tolerances: ATOL_MM (float32 on coordinates of a
 few hundred mm); the wall point and face may differ only where several are equally near.

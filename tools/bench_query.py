@@ -84,8 +84,8 @@ def prepare(scenes_dir: Path, names) -> dict:
             surf = mesh_graph(g, levels=2)
             lumen = lumen_from_sections(surf.sections)
             v, f, fb = _triangulate(surf)
-            note = (f"BraVa P1 whole brain: surface recon.mesh.mesh_graph(levels=2) triangulated, "
-                    f"lumen = round cones between its cross-sections")
+            note = ("BraVa P1 whole brain: surface recon.mesh.mesh_graph(levels=2) triangulated, "
+                    "lumen = round cones between its cross-sections")
         elif name == "aorta":
             from recon.graph_io import read_vtp_centerlines
 

@@ -1,5 +1,9 @@
 """Warp kernels for point-to-vessel distance queries (launched by :mod:`vascsim.query`).
 
+(Why one long module: Warp builds and caches one native module per Python module, with every
+``@wp.func`` it calls; the four query kernels share the round-cone, crease and pseudo-normal
+functions, so kept together they compile once, in about 20 s on a 2-core CPU.)
+
 Only ``@wp.func`` / ``@wp.kernel`` live here; :mod:`vascsim.query` owns devices,
 arrays and the meaning of every argument. All lengths are in the query's local
 frame: millimetres, shifted by the scene origin so float32 keeps its precision.
@@ -938,7 +942,7 @@ def morton_kernel(
 
 
 # ----------------------------------------------------------------------------- narrow band
-# A sparse grid of cells of side ``h`` over a band around the wall (vascsim._query_band builds it):
+# A sparse grid of cells of side ``h`` over a band around the wall (vascsim.query._band builds it):
 # blocks of 8^3 cells, ``block_table[(bz * by + by) * bx + bx]`` = brick number or -1, and
 # ``cell_range[brick * 512 + (lz * 8 + ly) * 8 + lx] = (start, count)`` into the candidate arrays,
 # sorted by ``cand_key`` ascending (the candidate's distance from the cell centre; capsules: its

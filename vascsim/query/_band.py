@@ -54,7 +54,7 @@ class Band:
     stats: dict = field(default_factory=dict)
 
     def struct(self):
-        """The band as the kernels' :class:`vascsim._kernels.Band` (made once)."""
+        """The band as the kernels' :class:`vascsim.query._kernels.Band` (made once)."""
         b = getattr(self, "_struct", None)
         if b is None:
             import warp as wp
@@ -96,7 +96,8 @@ def wall_samples_local(q, h: float, geometry: str) -> tuple[np.ndarray, float]:
     The mesh band follows the mesh; the capsule band follows the capsule union's wall (its
     uncovered wall samples) and, where the scene has one, the mesh too (the true wall, near
     which the guidewire's points lie even where the two differ)."""
-    from .query import _wall_samples, _wp
+    from ._lumen import _wall_samples
+    from ._types import _wp
     from . import _kernels as K
 
     pts = []
@@ -140,7 +141,7 @@ def candidate_cells(S, gap, lo, h, bdims, band_mm, *, workers=1):
 
 def build_band(q, geometry: str, *, cell_mm: float, band_mm: float, max_list: int) -> Band:
     """The band of ``geometry`` for query ``q`` (its BVH structures must be built)."""
-    from .query import _wp, STATUS_EXACT
+    from ._types import STATUS_EXACT, _wp
     from . import _kernels as K
 
     wp = _wp()
