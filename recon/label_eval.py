@@ -6,7 +6,8 @@ Repository segmentation) is a truth of real anatomy but carries no image. It is 
 modality's intensities, Gaussian noise), reconstructed, and the result is scored against
 the mask (:func:`score_against_mask`):
 
-* topology: the graph's cycles and components against the mask's Betti numbers
+* topology: the graph's cycles and components against the mask's Betti numbers and against
+  the loops of the mask that a graph keeps (:func:`truth_vessel_loops`)
   (:func:`mask_topology`: ``b0`` 26-connected components, ``b1`` independent loops from the
   Euler characteristic, ``b2`` enclosed cavities), and the same numbers of our own
   segmentation, which tells whether a loop was lost by the level set or later;
@@ -32,7 +33,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["ScanModel", "SCAN_MODELS", "simulate_scan", "mask_topology", "mask_skeleton", "mask_surface",
-           "centerline_samples", "score_against_mask", "score_centerlines", "threshold_baseline",
+           "centerline_samples", "score_against_mask", "truth_vessel_loops", "score_centerlines", "threshold_baseline",
            "RADIUS_CLASSES_MM"]
 
 #: Radius classes (mm) of the recall: ``[lo, hi)``.
@@ -192,6 +193,23 @@ def _inside(volume, mask: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def truth_vessel_loops(label, *, min_leaf_mm: float = 5.0) -> int:
+    """The loops of a label map that the graph stage keeps: cycles of the graph of its own
+    skeleton (:mod:`recon.skeleton`) after leaf pruning and the collapse of parallel pairs
+    shorter than ``min_leaf_mm`` (tunnels a few voxels long: a hole in a label, two touching
+    tubes). The mask's first Betti number counts those too."""
+    from .centerline import collapse_bubbles, prune_leaves, skeleton_to_graph
+    from .skeleton import skeletonize
+
+    m = np.asarray(label.array) > 0
+    skel, dist, _ = skeletonize(m, spacing_zyx=label.spacing_zyx)
+    g = skeleton_to_graph(skel, dist, label)
+    prune_leaves(g, min_leaf_mm=min_leaf_mm)
+    if collapse_bubbles(g, max_mm=min_leaf_mm):
+        prune_leaves(g, min_leaf_mm=min_leaf_mm)
+    return int(g.cycle_count())
+
+
 def threshold_baseline(image, label_mask: np.ndarray | None = None, *, level: float | None = None,
                        model: ScanModel | None = None) -> dict:
     """The peer in the same run: a plain threshold of the scan halfway between tissue and vessel
@@ -269,6 +287,7 @@ def score_against_mask(result, label, *, tol_mm: float = 1.0, surface_step_mm: f
         "segmentation": topo_ours,
         "graph": summ,
         "cycles": summ["cycles"], "truth_b1": topo_truth["b1"],
+        "truth_vessel_loops": truth_vessel_loops(label),
         "components": summ["components"], "truth_components": topo_truth["b0"],
         "recall_tol_mm": tol_mm, "recall": recall,
         "precision_dilated_1voxel": round(precision, 4), "inside_mask": round(inside_strict, 4),

@@ -34,7 +34,7 @@ def _polydata(vertices, faces):
     return pd
 
 
-def render_surfaces_png(layers, path, *, title: str = "", views=((0.0, -90.0), (0.0, 0.0)),
+def render_surfaces_png(layers, path, *, title: str = "", views=((90.0, 0.0), (15.0, -30.0)),
                         size_px=(1400, 700)) -> Path:
     """Render triangle meshes to a PNG, lit, headless.
 
@@ -99,7 +99,7 @@ def render_surfaces_png(layers, path, *, title: str = "", views=((0.0, -90.0), (
             ren = vtkRenderer()
             ren.SetViewport(k / n, 0.0, (k + 1) / n, 1.0)
             ren.SetBackground(1.0, 1.0, 1.0)
-            ren.SetUseDepthPeeling(1)
+            ren.SetUseDepthPeeling(0)
             for a in actors:
                 ren.AddActor(a)
             e, z = np.radians(elev), np.radians(azim)

@@ -158,7 +158,7 @@ def _fmt(row) -> str:
         return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
 
     rec = g(row, "recall", "r>=0.5", "recall") if "topcow" in row["case"] else g(row, "recall", "r>=1", "recall")
-    return (f"| {row['case']} | {f(row.get('cycles'))} / {f(row.get('truth_b1'))} | "
+    return (f"| {row['case']} | {f(row.get('cycles'))} / {f(row.get('truth_b1'))} ({f(row.get('truth_vessel_loops'))}) | "
             f"{f(g(row, 'segmentation', 'b1'))} | {f(g(row, 'threshold_peer', 'b1'))} | "
             f"{f(row.get('components'))} / {f(row.get('truth_components'))} | {f(rec, 3)} | "
             f"{f(row.get('precision_dilated_1voxel'), 3)} | {f(g(row, 'centerline_error_mm', 'mean'), 3)} | "
@@ -166,7 +166,7 @@ def _fmt(row) -> str:
             f"{f(row.get('seconds'), 1)} | {f(row.get('peak_rss_mb'), 0)} |")
 
 
-HEADER = ("| case | cycles ours / truth b1 | our mask b1 | threshold b1 | components ours / truth | recall | "
+HEADER = ("| case | cycles ours / truth b1 (truth's graph loops) | our mask b1 | threshold b1 | components ours / truth | recall | "
           "precision | centreline err mm | surface RMS mm ours->truth / truth->ours | s | peak MB |\n"
           "|---|---|---|---|---|---|---|---|---|---|---|")
 
