@@ -313,3 +313,23 @@ def test_levelset_short_threshold_loops_are_not_given_back():
     br = np.zeros_like(two)
     br[2, 5, 9:11] = True
     assert _short_loop_bridges(two, br, h, 15.0).sum() == 0
+
+
+def test_label_scan_and_score_on_a_torus_label():
+    """A torus label (ring 8 mm, tube 1.5 mm) scanned as MRA: the scan has the model's intensities,
+    and the scores see one loop, one component, the whole skeleton and a surface within a voxel."""
+    z, y, x = np.mgrid[0:24, 0:60, 0:60].astype(float) * 0.5
+    r_ring = np.sqrt((x - 15) ** 2 + (y - 15) ** 2)
+    label = Volume(((r_ring - 8.0) ** 2 + (z - 6.0) ** 2 <= 1.5 ** 2).astype(np.uint8), spacing=(0.5, 0.5, 0.5))
+    scan = LE.simulate_scan(label, model="mra", seed=1)
+    a, m = scan.array, label.array > 0
+    core = m & (np.sqrt((r_ring - 8.0) ** 2 + (z - 6.0) ** 2) < 0.8)
+    far = ~m & (np.abs(r_ring - 8.0) > 4.0)
+    assert abs(a[core].mean() - 700) < 15 and abs(a[far].mean() - 150) < 3 and abs(a[far].std() - 30) < 2
+    res = reconstruct(scan, FAST)
+    sc = LE.score_against_mask(res, label)
+    assert sc["truth_b1"] == 1 and sc["truth_vessel_loops"] == 1 and sc["truth_components"] == 1
+    assert sc["cycles"] == 1 and sc["components"] == 1
+    assert sc["recall"]["r>=1"]["recall"] >= 0.99 and sc["precision_dilated_1voxel"] == 1.0
+    assert max(sc["surface_rms_voxels"].values()) < 1.0
+    assert LE.threshold_baseline(scan, model=LE.SCAN_MODELS["mra"])["b1"] == 1
