@@ -47,11 +47,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recon.errors import InputError
+from recon.sections import BranchSections
 
 from ._geometry import (candidate_pairs, min_capsule_clearance, point_segment_distance,
                         rotation_minimizing_frames, round_cone_sdf, union_sdf, union_sdf_knn)
 
-__all__ = ["ProxyParams", "Sections", "LumenProxies", "WallProxies", "centerline_sections",
+__all__ = ["ProxyParams", "LumenProxies", "WallProxies", "centerline_sections",
            "lumen_proxies", "wall_proxies", "lumen_deviation", "ring_metrics", "ring_points",
            "refine_sections", "densify_sections", "junction_sections", "closed_ring_radius",
            "base_wall_radius", "wall_radius"]
@@ -160,27 +161,7 @@ class ProxyParams:
             raise InputError(f"max_patches={self.max_patches!r}: expected an integer >= 0")
 
 
-@dataclass
-class Sections:
-    """Cross-sections of one branch (the fields of ``recon.sections.BranchSections``).
-
-    Attributes
-    ----------
-    s : (m,) float64, mm        arc length from the branch source
-    centers : (m, 3) float64, mm
-    tangents : (m, 3) float64   unit, in flow direction
-    ups : (m, 3) float64        unit, perpendicular to the tangents (section frame)
-    radii : (m,) float64, mm
-    """
-
-    s: np.ndarray
-    centers: np.ndarray
-    tangents: np.ndarray
-    ups: np.ndarray
-    radii: np.ndarray
-
-
-def centerline_sections(graph) -> dict[int, Sections]:
+def centerline_sections(graph) -> dict[int, BranchSections]:
     """Cross-sections straight from the graph polylines (one per centreline point).
 
     Tangents are normalised central differences, ups a rotation-minimising frame. Used when no
@@ -200,7 +181,7 @@ def centerline_sections(graph) -> dict[int, Sections]:
             mid = u[:-1] + u[1:]
             n = np.linalg.norm(mid, axis=1)
             t[1:-1] = np.where(n[:, None] > 1e-9, mid / np.maximum(n, 1e-300)[:, None], u[1:])
-        out[bid] = Sections(np.concatenate([[0.0], np.cumsum(seg)]), p.copy(), t,
+        out[bid] = BranchSections(bid, np.concatenate([[0.0], np.cumsum(seg)]), p.copy(), t,
                             rotation_minimizing_frames(p, t), np.asarray(b.radii, float).copy())
     return out
 
@@ -218,7 +199,7 @@ def _hermite(c0, c1, t0, t1, u):
     return p, d
 
 
-def refine_sections(sections, surface_vertices, *, factor: int = 4, min_bins: int = 6) -> dict[int, Sections]:
+def refine_sections(sections, surface_vertices, *, factor: int = 4, min_bins: int = 6) -> dict[int, BranchSections]:
     """Insert ``factor - 1`` cross-sections between consecutive ones, fitted to the smooth surface.
 
     Catmull-Clark refines a tube's rings ``2^levels`` times between the base mesh's squares, so
@@ -234,7 +215,7 @@ def refine_sections(sections, surface_vertices, *, factor: int = 4, min_bins: in
 
     Parameters
     ----------
-    sections : dict[int, Sections-like], mm
+    sections : dict[int, BranchSections], mm
     surface_vertices : (v, 3) float64, mm
     factor : int >= 1 (1 returns copies of the input)
     """
@@ -307,7 +288,7 @@ def refine_sections(sections, surface_vertices, *, factor: int = 4, min_bins: in
             Tn[1:-1] = np.where(n > 1e-12, d / np.maximum(n, 1e-300), T[1:-1])
         Tn[orig] = T[orig]
         u0 = np.asarray(sections[bid].ups, float)[0]
-        out[bid] = Sections(S, P, Tn, rotation_minimizing_frames(P, Tn, u0), R)
+        out[bid] = BranchSections(bid, S, P, Tn, rotation_minimizing_frames(P, Tn, u0), R)
     return out
 
 
@@ -334,7 +315,7 @@ def densify_sections(sections, graph, *, max_spacing_radii: float = 2.0, min_spa
         s = np.asarray(sec.s, float)
         b = graph.branches.get(bid)
         if b is None:
-            out[bid] = Sections(s.copy(), c.copy(), t.copy(), np.asarray(sec.ups, float).copy(), r.copy())
+            out[bid] = BranchSections(bid, s.copy(), c.copy(), t.copy(), np.asarray(sec.ups, float).copy(), r.copy())
             continue
         gs = b.arclength()
         gp, gr = np.asarray(b.points, float), np.asarray(b.radii, float)
@@ -359,7 +340,7 @@ def densify_sections(sections, graph, *, max_spacing_radii: float = 2.0, min_spa
             ups = rotation_minimizing_frames(P, T, np.asarray(sec.ups, float)[0])
         else:
             ups = np.asarray(sec.ups, float).copy()
-        out[bid] = Sections(S, P, T, ups, R)
+        out[bid] = BranchSections(bid, S, P, T, ups, R)
     return out
 
 
@@ -489,7 +470,7 @@ def lumen_proxies(sections, *, merge_tol_mm: float | None = None,
 
     Parameters
     ----------
-    sections : dict[int, Sections-like]
+    sections : dict[int, BranchSections]
         Branch id -> object with ``s``, ``centers`` (m, 3) mm, ``radii`` (m,) mm.
     merge_tol_mm, merge_tol_frac : float, optional
         Merge tolerance, absolute (mm) and/or relative to the local radius (the smaller applies);
@@ -665,7 +646,7 @@ def wall_proxies(sections, graph, lumen: LumenProxies, *, thinnest_instrument_mm
 
     Parameters
     ----------
-    sections : dict[int, Sections-like]
+    sections : dict[int, BranchSections]
         The sections ``lumen`` was built from (``ups`` give the ring frames).
     graph : recon.graph.VascularGraph
         Gives the node degrees: branch ends at nodes of degree >= 2 get a dome.

@@ -225,7 +225,7 @@ def test_end_section_inside_its_neighbour_is_dropped():
     its lumen union and gets no wall ring running inward through the bigger sphere: such a ring
     left the sphere's far side bare (1.3 mm gap on a demo phantom) and, with w from the pinch's
     radius, inflated the branch's ring count."""
-    from scenes.proxies import Sections
+    from recon.sections import BranchSections
 
     g = straight_tube(radius=2.0, n=7)
     sec = centerline_sections(g)
@@ -235,7 +235,7 @@ def test_end_section_inside_its_neighbour_is_dropped():
     c[-1] = c[-2] + 0.5 * (c[-1] - c[-2]) / np.linalg.norm(c[-1] - c[-2])   # 0.5 mm on, radius 0.3
     r = s.radii.copy()
     r[-1] = 0.3
-    pinched = {0: Sections(s.s.copy(), c, s.tangents.copy(), s.ups.copy(), r)}
+    pinched = {0: BranchSections(0, s.s.copy(), c, s.tangents.copy(), s.ups.copy(), r)}
     lp = lumen_proxies(pinched)
     assert len(lp) == len(c) - 2 and lp.sec1[-1] == len(c) - 2
     wp = wall_proxies(pinched, g, lp, thinnest_instrument_mm=INSTR)
