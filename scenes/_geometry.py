@@ -244,3 +244,12 @@ def union_sdf_knn(points, p0, p1, r0, r1, *, k=16, chunk=100_000):
     exact, _ = union_sdf(pts, p0, p1, r0, r1, reach=np.maximum(out, 0.0) * (1 + 1e-9) + 1e-12, chunk=50_000)
     np.minimum(out, exact, out=out)
     return out
+
+
+def _perp_basis(w):
+    k = np.argmin(np.abs(w), axis=1)
+    e = np.zeros_like(w)
+    e[np.arange(len(w)), k] = 1.0
+    a = np.cross(w, e)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    return a, np.cross(w, a)
