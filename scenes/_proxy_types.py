@@ -146,7 +146,7 @@ class LumenProxies:
         return len(self.p0)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The ``lumen_*`` arrays of ``vessel.npz`` (see docs/HELPERS.md)."""
+        """The ``lumen_*`` arrays of ``vessel.npz`` (see docs/architecture.md)."""
         return {"lumen_p0": self.p0, "lumen_p1": self.p1, "lumen_r0": self.r0, "lumen_r1": self.r1,
                 "lumen_branch": self.branch, "lumen_segment": self.segment,
                 "lumen_s0": self.s0, "lumen_s1": self.s1}

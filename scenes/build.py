@@ -5,7 +5,7 @@
 * ``scene.xml`` + ``assets/vessel_surface.obj`` (MuJoCo, metres; see :mod:`scenes.mjcf`) and
   ``scene.mjb``, the same model compiled (``mujoco.MjModel.from_binary_path`` loads it at once);
 * ``scene.usda`` (and ``scene.usdc`` / ``scene.usdz`` when asked; see :mod:`scenes.usd`);
-* ``vessel.npz``: the runtime contract of docs/HELPERS.md, all mm: ``lumen_p0, lumen_p1,
+* ``vessel.npz``: the runtime contract of docs/architecture.md, all mm: ``lumen_p0, lumen_p1,
   lumen_r0, lumen_r1, lumen_branch, lumen_segment, lumen_s0, lumen_s1, surface_vertices,
   surface_faces, surface_face_branch``;
 * ``graph.json`` (the validated graph, mm);
@@ -165,7 +165,7 @@ class Scene:
         return None if self.inlet is None else int(self.inlet.node)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays of ``vessel.npz`` (docs/HELPERS.md), mm."""
+        """The arrays of ``vessel.npz`` (docs/architecture.md), mm."""
         a = self.lumen.arrays()
         a.update(surface_vertices=self.vertices, surface_faces=self.faces, surface_face_branch=self.face_branch)
         return a

@@ -154,7 +154,7 @@ class VesselQuery:
 
     @classmethod
     def from_scene(cls, scene_dir, **kwargs) -> "VesselQuery":
-        """From a scene directory's ``vessel.npz`` (see docs/HELPERS.md, scene contract)."""
+        """From a scene directory's ``vessel.npz`` (see docs/architecture.md, scene contract)."""
         path = Path(scene_dir)
         npz = path / "vessel.npz" if path.is_dir() else path
         if not npz.is_file():
