@@ -35,7 +35,8 @@ from .skeleton import SkeletonParams, skeletonize
 from .volume import Volume, read_volume, validate_volume, write_volume
 
 # public name -> module that defines it, imported on first access
-_LAZY = {"MeshParams": "mesh", "VesselSurface": "mesh", "mesh_graph": "mesh", "write_mesh_outputs": "mesh"}
+_LAZY = {"MeshParams": "mesh", "VesselSurface": "mesh", "mesh_graph": "mesh", "write_mesh_outputs": "mesh",
+         "PolyMesh": "polymesh", "catmull_clark": "subdivision"}
 
 __all__ = ["Branch", "VascularGraph", "read_graph", "write_graph", "VascsimError", "InputError",
            "GraphError", "VolumeError", "MeshError",
