@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 import numbers
 import weakref
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -648,6 +648,3 @@ def compare_models(m1, m2, *, rtol=1e-6, atol=1e-9) -> list[str]:
                     diffs.append(f"opt.{k}: {v1} != {v2}")
     return diffs
 
-
-def scene_options_dict(options: SceneOptions) -> dict:
-    return asdict(options)
