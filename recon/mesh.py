@@ -37,7 +37,10 @@ class FitParams:
     diagonal of ``S^T S``. The topology (and so every check) is that of the tiling.
 
     enabled : fit at all.
-    weight : pull toward the tiled base mesh (smoothness; 0 = none).
+    weight : pull toward the tiled base mesh (smoothness; 0 = none). On BraVa BG05 (to the
+        lumen RMS / kappa1 RMS of L1 tube walls): no fit 0.114 mm / 0.349, weight 0.1
+        0.090 / 0.503, 0.5 0.094 / 0.425, 2.0 0.099 / 0.380: the lumen's creases and radius
+        jumps roughen what follows them closely.
     iterations : fits, each from the nearest points of the previous one.
     max_move_radii : a target farther than this many local radii from its vertex is not used
         (a vertex far from its own vessel's lumen is the tiling's, not the lumen's, business).
@@ -46,7 +49,7 @@ class FitParams:
     """
 
     enabled: bool = True
-    weight: float = 0.1
+    weight: float = 0.5
     iterations: int = 1
     max_move_radii: float = 1.0
     max_rows_per_vertex: int = 4
