@@ -130,14 +130,14 @@ def test_thin_wire_in_native_mode_stays_inside_at_a_65_degree_side_branch(side65
 
 
 def test_thin_wire_at_half_the_step_stays_inside(side65_thin):
-    """The same run at a 0.5 ms step (1.5 s simulated, past the 1 ms run's escape at 1.22 s):
-    no escape, penetration below the wire radius."""
+    """The same run at a 0.5 ms step (up to 1.5 s simulated; it now reaches the end of the side
+    branch just before): no escape, penetration below half the wire radius."""
     d, end = side65_thin
     scene = load_scene(d)
     scene.model.opt.timestep = 0.0005
     res = run_scenario(scene, target=end, mode="query", steps=3000, seed=0, drive=FAST)
     s = res.summary
-    assert s["steps"] == 3000 and not s["escaped"], f"stopped ({s['stop_reason']}) at step {s['steps']}"
+    assert s["stop_reason"] in ("reached", "budget") and not s["escaped"], f"stopped ({s['stop_reason']}) at step {s['steps']}"
     assert s["max_excursion_mm"] <= s["wire"]["radius_mm"]
     assert s["max_penetration_mm"] < 0.5 * s["wire"]["radius_mm"]
 

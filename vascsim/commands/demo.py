@@ -24,7 +24,7 @@ def add_arguments(p):
     p.add_argument("--out", default="demo_out", help="output folder (default ./demo_out)")
     p.add_argument("--levels", type=int, default=2, help="Catmull-Clark levels (default 2)")
     p.add_argument("--orientation", type=int, default=6, help="phantom pose 0..11 (default 6 = M7)")
-    p.add_argument("--steps", type=int, default=3000, help="guidewire steps (default 3000)")
+    p.add_argument("--steps", type=int, default=10000, help="guidewire step budget (default 10000 = 10 s)")
     p.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
 
 
@@ -108,9 +108,11 @@ def run(args) -> int:
         summary["scene"] = json.loads((tmp / "scene" / "scene_report.json").read_text())
         # 6. guidewire harness
         if importlib.util.find_spec("vascsim.commands.harness") is not None:
-            _say("6/6 pushing the guidewire to the farthest end (query mode)")
-            _stage("harness", ["harness", "scene", "--out", "harness", "--mode", "query", "--steps", str(args.steps)],
-                   tmp)
+            # the reconstructed tubes are 1-2.5 mm in radius: a 0.014 inch navigation wire (query mode
+            # mounts it in the scene built with the 0.035), its tip shape chosen for the route
+            _say("6/6 driving a 0.014 inch guidewire to the farthest end (query mode)")
+            _stage("harness", ["harness", "scene", "--out", "harness", "--mode", "query", "--steps", str(args.steps),
+                               "--wire", "0.014", "--tip", "auto"], tmp)
             summary["harness"] = json.loads((tmp / "harness" / "summary.json").read_text())
         else:
             _say("6/6 guidewire harness: not built yet, skipped")
