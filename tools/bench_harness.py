@@ -120,7 +120,12 @@ def harness_case(scene, mode: str, steps: int, speed: float) -> dict:
     res = run_scenario(scene, mode=mode, steps=steps,
                        drive=DriveParams(push_speed_m_s=speed, settle_steps=100, max_retries=10 ** 9))
     s = res.summary
-    return {"steps_per_second": s["steps_per_second"], "cpu_steps_per_second": s["steps"] / max(s["cpu_seconds"], 1e-9),
+    # a rate measured on a wire that does not move says little: the tip's progress along the route
+    # over the run's second half (issue 21: the P1 tip sat at 36.5 mm for the second half)
+    st = res.arrays["step_s_tip_mm"]
+    half = float(st[-1] - st[len(st) // 2]) if len(st) > 1 else 0.0
+    return {"moving": half > 1.0, "progress_second_half_mm": round(half, 3),
+            "steps_per_second": s["steps_per_second"], "cpu_steps_per_second": s["steps"] / max(s["cpu_seconds"], 1e-9),
             "point_queries_per_second": s["point_queries_per_second"],
             "points": s["points_per_query"], "steps": s["steps"], "stop_reason": s["stop_reason"],
             "progress_mm": s["progress_mm"], "max_penetration_mm": s["max_penetration_mm"],
@@ -289,7 +294,8 @@ def main(argv=None) -> int:
               f"{r['steps_per_second'] / cs:.2f} |")
     for k in [k for k in ("ours query", "ours native") if k in best]:
         t = best[k]["time_per_step_us"]
-        print(f"{k}: per step {t} us wall, {best[k]['cpu_time_per_step_us']} us CPU; stop {best[k]['stop_reason']} at {best[k]['progress_mm']:.1f} mm; "
+        print(f"{k}: per step {t} us wall, {best[k]['cpu_time_per_step_us']} us CPU; stop {best[k]['stop_reason']} at {best[k]['progress_mm']:.1f} mm "
+              f"({'moving' if best[k]['moving'] else 'NOT moving'}: {best[k]['progress_second_half_mm']:.1f} mm in the second half); "
               f"penetration max {best[k]['max_penetration_mm']:.3f} mm p95 {best[k]['p95_penetration_mm']:.4f} mm")
     if "batch" in best:
         b = best["batch"]
