@@ -726,6 +726,14 @@ class DriveParams:
     stuck_progress_mm : float
     retract_mm : float           pull back this far (plus a local radius) in a recovery
     max_retries : int            recoveries before the run stops as stuck
+    roll : str                   ``"tip"``: roll the shaped tip's rest bend about its axis (a torque-
+                                 transmitting wire whose tip follows the hub; the default), ``"hub"``:
+                                 turn the whole wire at the inlet with the spin servo
+    push_boost_per_s : float     integral gain of the push on the hub's speed error (the command rises
+                                 up to the control limit where the wire resists)
+    astray_steps : int           steps with the tip in another vessel than the route's = a wrong turn
+    site_retries : int           recoveries at one place before a route around it is taken
+    tip_force_limit_n : float    above this wall force on the tip, pull back gently until it halves
     settle_steps : int           steps at the start with no push while gravity and the shaped tip's
                                  spring reference ramp up from zero (the wire is built straight and
                                  unloaded; loading it at once drops it onto the sheath)
@@ -748,6 +756,7 @@ class DriveParams:
     push_boost_per_s: float = 20.0
     astray_steps: int = 20
     site_retries: int = 3
+    tip_force_limit_n: float = 0.8
 
     def __post_init__(self):
         if self.roll not in ("tip", "hub"):
@@ -842,6 +851,9 @@ class Driver:
             self.roll_mode = "none"
         self.roll = 0.0               # the tip's roll about its own axis (roll="tip"), rad
         self._boost = 0.0             # the push command's integral share (m/s)
+        self._tip_force = 0.0         # the wall's force on the shaped tip in the last step (N)
+        self._easing = False
+        self._tip_pts = 2 * self.n_tip + 1
         self._push_dof = int(m.jnt_dofadr[self.chain.push_joint]) if self.chain.push_joint >= 0 else -1
         self._spin_sign = 0.0         # the last turning direction (kept through the +-pi flip of the error)
         # a random initial roll of the shaped tip (the seed's effect)
@@ -980,6 +992,14 @@ class Driver:
                 else:
                     self._boost = 0.0
                 push = speed + self._boost
+                # a hand that feels the tip pressed too hard eases off until it is let go
+                if self._tip_force > p.tip_force_limit_n:
+                    self._easing = True
+                elif self._tip_force < 0.5 * p.tip_force_limit_n:
+                    self._easing = False
+                if self._easing:
+                    self._boost = 0.0
+                    push = -0.25 * min(p.push_speed_m_s, push_max)
                 if holding:
                     st.best_step = self.steps          # waiting for the turn is not being stuck
                 elif self.steps - st.best_step > p.stuck_window_steps // 3:
@@ -1056,6 +1076,9 @@ class Driver:
         r_loc = self.path.radius_at(s)
         on_path = dist <= r_loc + wc.radius_mm
         st.s_tip = s
+        F = wc.applied_force_n if self.mon.mode == "query" else wc.native_force_n
+        f = F[-self._tip_pts:].sum(axis=0)
+        self._tip_force = math.sqrt(float(f @ f))
         self.series["s_tip_mm"].append(s)
         if not wc.stable:
             st.reason = "unstable"
