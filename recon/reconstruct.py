@@ -49,7 +49,11 @@ from .radius import RadiusParams, coverage_from_phi
 from .skeleton import SkeletonParams
 from .volume import Volume, validate_volume
 
-__all__ = ["ReconstructParams", "ReconstructResult", "MeshStageError", "reconstruct", "STAGES"]
+__all__ = ["ReconstructParams", "ReconstructResult", "MeshStageError", "reconstruct", "STAGES", "PAPER_VOXEL_MM"]
+
+#: In-plane voxel of the paper's CTA (mm), the scale its §3.1 lengths were set for
+#: (``--length-scale voxel`` scales them by the smallest voxel / this).
+PAPER_VOXEL_MM = 0.6
 
 STAGES = ("clean", "enhance", "levelset", "isosurface", "skeleton", "centerline", "radius", "orient", "mesh")
 
@@ -278,6 +282,35 @@ class ReconstructResult:
     phi: np.ndarray
     surface: object
     report: dict
+
+    def write(self, out_dir, *, picture: bool = True) -> None:
+        """Write what ``vascsim reconstruct`` writes into the existing folder ``out_dir``:
+        ``isosurface.stl`` (S0), the smooth surface's files when there is one
+        (:func:`recon.mesh.write_mesh_outputs`: ``base.obj``, ``surface_L*.obj``, ``surface.stl``,
+        ``mesh_report.json``, ``surface.png`` with ``picture``), ``graph.json``, ``report.json``."""
+        from pathlib import Path
+
+        from ._files import atomic_write_text
+        from ._json import dumps
+        from .graph_io import write_graph_json
+        from .polymesh import PolyMesh, write_stl
+
+        out = Path(out_dir)
+        write_stl(PolyMesh.from_faces(self.isosurface_vertices, self.isosurface_faces), out / "isosurface.stl")
+        if self.surface is not None:
+            from .mesh import write_mesh_outputs
+
+            write_mesh_outputs(self.surface, out, picture=picture)
+        write_graph_json(self.graph, out / "graph.json")
+        atomic_write_text(out / "report.json", dumps(self.report))
+
+    def save(self, out_dir, *, picture: bool = True, force: bool = False):
+        """:meth:`write` into ``out_dir`` whole or not at all (a staged folder moved into place)."""
+        from ._files import staged_output_dir
+
+        with staged_output_dir(out_dir, force=force) as tmp:
+            self.write(tmp, picture=picture)
+        return out_dir
 
 
 # --------------------------------------------------------------------------- memory

@@ -34,7 +34,7 @@ __all__ = ["SimScene", "load_vessel", "check_vessel_scale", "scene_from_graph", 
 # headless by default, before MuJoCo's first import fixes its GL backend (MUJOCO_GL=glfw: a window)
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-PAPER_VOXEL_MM = 0.6  # in-plane voxel of the paper's CTA, the scale its §3.1 lengths were set for
+from recon.reconstruct import PAPER_VOXEL_MM  # noqa: E402  (the scale of the paper's lengths)
 
 
 @dataclass

@@ -6,7 +6,6 @@ import json
 import sys
 
 NAME = "reconstruct"
-PAPER_VOXEL_MM = 0.6  # in-plane voxel of the paper's CTA, the scale its §3.1 lengths were set for
 HELP = ("segment a CTA/MRA volume (NIfTI, NRRD, MHA, DICOM folder, .npz) into a directed vascular graph, "
         "its level-set iso-surface S0 and the smooth surface")
 
@@ -90,11 +89,11 @@ def run(args) -> int:
     from pathlib import Path
 
     from recon.errors import InputError, VolumeError
-    from recon.graph_io import write_graph_json
     from recon.reconstruct import MeshStageError, ReconstructParams, reconstruct
     from recon.volume import read_volume
 
     from .._outdir import staged_output_dir
+    from ..pipeline import reconstruct_params_for
 
     out = Path(args.out)
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not args.force)):
@@ -132,20 +131,12 @@ def run(args) -> int:
     with staged_output_dir(out, force=args.force) as tmp:
         volume = read_volume(args.volume)
         if args.length_scale and scale is None:
-            params = params.scaled_lengths(float(min(volume.in_mm(params.units).spacing)) / PAPER_VOXEL_MM)
+            params = reconstruct_params_for(volume, params, length_scale="voxel")
         try:
             result = reconstruct(volume, params, progress=_Bars())
         except MeshStageError as e:  # keep the work: the --no-mesh outputs, the report saying why
             result, mesh_failed = e.result, str(e)
-        from recon.polymesh import PolyMesh, write_stl
-
-        write_stl(PolyMesh.from_faces(result.isosurface_vertices, result.isosurface_faces), tmp / "isosurface.stl")
-        if result.surface is not None:
-            from recon.mesh import write_mesh_outputs
-
-            write_mesh_outputs(result.surface, tmp, picture=not args.no_picture)
-        write_graph_json(result.graph, tmp / "graph.json")
-        (tmp / "report.json").write_text(json.dumps(result.report, indent=1, default=_json_default))
+        result.write(tmp, picture=not args.no_picture)
     for w in result.report.get("warnings", []):
         print(f"vascsim {NAME}: warning: {w}", file=sys.stderr)
     print(json.dumps({"out": str(out), "graph": result.report["graph"],
@@ -163,15 +154,3 @@ def run(args) -> int:
 def _one_line(text: str, limit: int = 400) -> str:
     text = " ".join(str(text).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
