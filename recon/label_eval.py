@@ -68,7 +68,7 @@ SCAN_MODELS = {
 }
 
 
-def simulate_scan(label, *, model: ScanModel | str = "mra", seed: int = 0):
+def simulate_scan(label, *, model: ScanModel | str = "mra", seed: int = 0, occupancy: np.ndarray | None = None):
     """Scan a label map with its own header.
 
     Parameters
@@ -79,6 +79,9 @@ def simulate_scan(label, *, model: ScanModel | str = "mra", seed: int = 0):
         A :class:`ScanModel` or a key of :data:`SCAN_MODELS`.
     seed : int
         Seed of the noise.
+    occupancy : (nz, ny, nx) array of 0..1, optional
+        The share of each voxel inside the vessel (a sub-voxel truth, e.g.
+        :func:`recon.tree_scan.voxelise_tree`'s), scanned instead of the binary mask.
 
     Returns
     -------
@@ -94,7 +97,13 @@ def simulate_scan(label, *, model: ScanModel | str = "mra", seed: int = 0):
     mask = np.asarray(label.array) > 0
     if not mask.any():
         raise InputError(f"{label.source}: the label map has no vessel voxel")
-    img = ndi.gaussian_filter(mask.astype(np.float32), sigma=float(model.psf_voxels), mode="nearest")
+    if occupancy is not None:
+        occupancy = np.asarray(occupancy, np.float32)
+        if occupancy.shape != mask.shape:
+            raise InputError(f"occupancy shape {occupancy.shape} differs from the label's {mask.shape}")
+        img = ndi.gaussian_filter(np.clip(occupancy, 0.0, 1.0), sigma=float(model.psf_voxels), mode="nearest")
+    else:
+        img = ndi.gaussian_filter(mask.astype(np.float32), sigma=float(model.psf_voxels), mode="nearest")
     img *= np.float32(model.vessel - model.background)
     img += np.float32(model.background)
     rng = np.random.default_rng(seed)
@@ -222,7 +231,8 @@ def threshold_baseline(image, label_mask: np.ndarray | None = None, *, level: fl
     return {"level": float(level), **mask_topology(m)}
 
 
-def score_against_mask(result, label, *, tol_mm: float = 1.0, surface_step_mm: float | None = None) -> dict:
+def score_against_mask(result, label, *, tol_mm: float = 1.0, surface_step_mm: float | None = None,
+                       surface: bool = True) -> dict:
     """Score a :class:`~recon.reconstruct.ReconstructResult` against the label map it was scanned from.
 
     Parameters
@@ -234,6 +244,8 @@ def score_against_mask(result, label, *, tol_mm: float = 1.0, surface_step_mm: f
         A truth skeleton point is found when our centreline passes within this distance.
     surface_step_mm : float, optional
         Sampling step of the surface distances (default: half the smallest voxel).
+    surface : bool
+        Measure the surface distances (False: the ``surface_*`` entries are None).
 
     Returns
     -------
@@ -271,16 +283,18 @@ def score_against_mask(result, label, *, tol_mm: float = 1.0, surface_step_mm: f
     dil = ndi.binary_dilation(truth, structure=np.ones((3, 3, 3), bool))
     precision = float(np.mean(_inside(label, dil, ours)))
     inside_strict = float(np.mean(_inside(label, truth, ours)))
-    tv, tf = mask_surface(label)
-    if result.surface is not None:
-        sf, _ = result.surface.levels[-1].triangulate()
-        sv = result.surface.levels[-1].vertices
-        which = f"smooth surface L{len(result.surface.levels) - 1}"
-    else:
-        sv, sf = result.isosurface_vertices, result.isosurface_faces
-        which = "S0 (level-set iso-surface; not meshed)"
-    step = surface_step_mm if surface_step_mm is not None else 0.5 * float(min(label.spacing))
-    sd = surface_distance((sv, sf), (tv, tf), step_mm=step, min_samples=20_000, max_samples=400_000)
+    which, sd = None, None
+    if surface:
+        tv, tf = mask_surface(label)
+        if result.surface is not None:
+            sf, _ = result.surface.levels[-1].triangulate()
+            sv = result.surface.levels[-1].vertices
+            which = f"smooth surface L{len(result.surface.levels) - 1}"
+        else:
+            sv, sf = result.isosurface_vertices, result.isosurface_faces
+            which = "S0 (level-set iso-surface; not meshed)"
+        step = surface_step_mm if surface_step_mm is not None else 0.5 * float(min(label.spacing))
+        sd = surface_distance((sv, sf), (tv, tf), step_mm=step, min_samples=20_000, max_samples=400_000)
     vox = float(min(label.spacing))
     return {
         "truth": {**topo_truth, "skeleton_points": int(len(sk_pts))},
@@ -294,10 +308,12 @@ def score_against_mask(result, label, *, tol_mm: float = 1.0, surface_step_mm: f
         "centerline_error_mm": {"mean": round(float(d_ours_to_truth.mean()), 4),
                                 "p95": round(float(np.percentile(d_ours_to_truth, 95)), 4)},
         "surface": which,
-        "surface_rms_mm": {"ours_to_truth": round(sd.forward.rms, 4), "truth_to_ours": round(sd.backward.rms, 4)},
-        "surface_rms_voxels": {"ours_to_truth": round(sd.forward.rms / vox, 3),
-                               "truth_to_ours": round(sd.backward.rms / vox, 3)},
-        "surface_max_mm": {"ours_to_truth": round(sd.forward.max, 3), "truth_to_ours": round(sd.backward.max, 3)},
+        "surface_rms_mm": None if sd is None else {"ours_to_truth": round(sd.forward.rms, 4),
+                                                   "truth_to_ours": round(sd.backward.rms, 4)},
+        "surface_rms_voxels": None if sd is None else {"ours_to_truth": round(sd.forward.rms / vox, 3),
+                                                       "truth_to_ours": round(sd.backward.rms / vox, 3)},
+        "surface_max_mm": None if sd is None else {"ours_to_truth": round(sd.forward.max, 3),
+                                                   "truth_to_ours": round(sd.backward.max, 3)},
         "seconds": result.report.get("seconds_total"),
         "peak_rss_mb": result.report.get("peak_rss_mb"),
         "seconds_scoring": round(time.perf_counter() - t0, 2),

@@ -2,6 +2,8 @@
 
     python tools/bench_real.py ../shared/data/real --out bench_real_out [--cases topcow,vmr] [--json FILE]
     python tools/bench_real.py path/to/cow_labels_mr_007.nii.gz --modality mra
+    python tools/bench_real.py --trees ../shared/data/brava-trees [--all | --sample 3 --seed 0] \
+        [--trees ../shared/data/brava/P1_whole_brain_BraVa.swc] --out docs/real_data
 
 A folder is searched for the cases it knows (``DIR`` or ``DIR/real``):
 
@@ -12,6 +14,15 @@ A folder is searched for the cases it knows (``DIR`` or ``DIR/real``):
   ``centerlines.vtp``), reconstructed from the real image with ``units=cm`` and a seed on
   the largest VMTK vessel, scored against the segmentation and the centerlines;
 * ``topcow/mra_crop.mha``: a real TOF-MRA without a label (cycles, components, picture).
+
+A **population of traced trees** (``--trees``: a folder of SWC files, mm, or one file;
+repeatable) is the whole-brain head-CTA case: each tree is voxelised on a 0.45 x 0.45 x
+0.6 mm grid (``recon.tree_scan.voxelise_tree``: the round-cone union, i.e. the true lumen,
+as truth mask and partial-volume occupancy), scanned as a head CTA (+350 HU blood on +40 HU
+brain, PSF half a voxel, noise SD 20 HU), reconstructed without the mesh stage and scored
+(``recon.tree_scan.score_tree``): one row per tree, the worst tree named with its cause. A
+folder gives a seeded sample of ``--sample`` trees (default 3, to fit a shared 2-core
+machine) unless ``--all``; files given directly always run.
 
 A label map given directly is scanned with ``--modality``. Each case prints one row (the
 table of docs/real_data.md) and writes ``OUT/<case>.png`` (lit, VTK offscreen) and
@@ -145,6 +156,130 @@ def run_case(name, kind, spec, out: Path, *, levels: int, seed: int = 0) -> dict
     (out / f"{name}.json").write_text(json.dumps(row, indent=1, default=float))
     return row
 
+def _tree_cases(paths, *, sample: int, seed: int, all_trees: bool):
+    """(name, "tree", spec) of the SWC trees: a folder's seeded sample (or all), files as given."""
+    out = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files = sorted(p.glob("*.swc"))
+            if not all_trees and len(files) > sample:
+                rng = np.random.default_rng(seed)
+                files = [files[i] for i in sorted(rng.choice(len(files), size=sample, replace=False))]
+        else:
+            files = [p]
+        out += [(f"brava-{f.stem}", "tree", {"swc": f}) for f in files]
+    return out
+
+
+def _where_extra(res, truth) -> dict:
+    """Where our extra topology is: the components beyond the largest (size, distance to the
+    largest, share inside the truth mask) and the branches of our cycles outside the truth."""
+    from scipy.spatial import cKDTree
+
+    from recon import label_eval as LE
+
+    g = res.graph
+    comps = g.components()
+    info = {}
+    if len(comps) > 1:
+        def pts(bids):
+            p = [g.branches[b].points for b in bids]
+            return np.concatenate(p) if p else np.zeros((0, 3))
+        sizes = [(float(sum(g.branches[b].length for b in bids)), i) for i, (_nodes, bids) in enumerate(comps) if bids]
+        sizes.sort(reverse=True)
+        main = cKDTree(pts(comps[sizes[0][1]][1]))
+        m = np.asarray(truth.label.array) > 0
+        extra = []
+        for length, i in sizes[1:]:
+            p = pts(comps[i][1])
+            if not len(p):
+                continue
+            extra.append({"length_mm": round(length, 2), "gap_to_main_mm": round(float(main.query(p)[0].min()), 2),
+                          "inside_mask": round(float(np.mean(LE._inside(truth.label, m, p))), 3),
+                          "median_radius_mm": round(float(np.median(np.concatenate(
+                              [g.branches[b].radii for b in comps[i][1]]))), 3),
+                          "at_mm": [round(float(v), 1) for v in p[len(p) // 2]]})
+        info["extra_components"] = extra[:10]
+    return info
+
+
+def run_tree(name, spec, out: Path, *, seed: int = 0, picture: bool = True) -> dict:
+    """One traced tree as a head CTA: voxelise, scan, reconstruct (no mesh), score, picture."""
+    import resource
+
+    from recon import label_eval as LE
+    from recon.reconstruct import ReconstructParams, reconstruct
+    from recon.render_vtk import render_surfaces_png
+    from recon.tree_scan import scan_tree, score_tree, voxelise_tree
+
+    row = {"case": name, "kind": "tree", "swc": str(spec["swc"])}
+    t0 = time.perf_counter()
+    truth = voxelise_tree(spec["swc"])
+    scan = scan_tree(truth, model="cta", seed=seed)
+    row["voxelise_scan_seconds"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()
+    res = reconstruct(scan, ReconstructParams(mesh_levels=None))
+    row["wall_seconds"] = round(time.perf_counter() - t0, 2)
+    del scan
+    row.update(score_tree(res, truth, surface=True))
+    row["modality"] = "cta (head: +350 HU on +40 HU)"
+    row["where_extra"] = _where_extra(res, truth)
+    row["warnings"] = res.report.get("warnings", [])
+    L = res.report["stages"].get("levelset", {})
+    row["levelset"] = {k: v for k, v in L.items() if k.startswith(("topology", "thin_vessel_voxels", "thin_vessel_loop",
+                                                                  "vessel_", "init_", "inside_", "seeds"))}
+    row["stage_seconds"] = {k: v.get("seconds") for k, v in res.report["stages"].items()}
+    row["process_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+    if picture:
+        png = out / f"{name}.png"
+        truth_vf = LE.mask_surface(truth.label)
+        render_surfaces_png(_surface_layers(res, truth_vf), png,
+                            title=f"{name} as head CTA: ours S0 (red), true lumen mask (blue, translucent)")
+        row["picture"] = png.name
+    (out / f"{name}.json").write_text(json.dumps(row, indent=1, default=float))
+    return row
+
+
+TREE_HEADER = ("| tree | cycles ours / mask b1 (extra) | components ours / mask / true trees | SWC recall r >= 0.6 mm: "
+               "branches (length) | mask-skeleton recall r >= 0.5 | precision | centreline err mm | "
+               "S0 RMS mm ours->truth / truth->ours | s | peak MB |\n"
+               "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _fmt_tree(row) -> str:
+    r = row["swc_recall"]
+    s = row.get("surface_rms_mm") or {}
+    rec05 = row["recall"].get("r>=0.5", {}).get("recall")
+    return (f"| {row['case']} | {row['cycles']} / {row['truth_b1']} ({row['extra_cycles']:+d}) | "
+            f"{row['components']} / {row['truth_components']} / {row['true_trees']} | "
+            f"{r['branches_found']} of {r['branches']} = {r['branch_recall']:.3f} ({r['length_recall']:.3f}) | "
+            f"{'-' if rec05 is None else f'{rec05:.3f}'} | {row['precision_dilated_1voxel']:.3f} | "
+            f"{row['centerline_error_mm']['mean']:.3f} | "
+            f"{s.get('ours_to_truth', '-')} / {s.get('truth_to_ours', '-')} | {row['seconds']:.1f} | "
+            f"{row['peak_rss_mb']:.0f} |")
+
+
+def _worst_tree(rows) -> str:
+    """The worst tree (most extra loops and components, then lowest recall) and its cause."""
+    w = max(rows, key=lambda r: (max(r["extra_cycles"], 0) + max(r["extra_components"], 0),
+                                 -(r["swc_recall"]["branch_recall"] or 0.0), r["seconds"]))
+    r = w["swc_recall"]
+    bits = [f"worst tree {w['case']}: {w['extra_cycles']:+d} cycles beyond the mask's b1 = {w['truth_b1']}, "
+            f"{w['extra_components']:+d} components, {r['branches_found']} of {r['branches']} branches r >= 0.6 mm, "
+            f"{w['seconds']:.0f} s"]
+    ex = w.get("where_extra", {}).get("extra_components", [])
+    if ex:
+        e = ex[0]
+        bits.append(f"largest extra component {e['length_mm']} mm long, median radius {e['median_radius_mm']} mm, "
+                    f"{e['gap_to_main_mm']} mm from the tree, {100 * e['inside_mask']:.0f} % inside the mask")
+    if r["missed"]:
+        m = r["missed"][0]
+        bits.append(f"longest missed branch {m['length_mm']} mm, median radius {m['median_radius_mm']} mm, "
+                    f"{100 * m['found_share']:.0f} % found, at {m['middle_mm']}")
+    return "; ".join(bits)
+
+
 
 def _fmt(row) -> str:
     def g(d, *ks):
@@ -173,7 +308,14 @@ HEADER = ("| case | cycles ours / truth b1 (truth's graph loops) | our mask b1 |
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("target", help="a folder of cases (../shared/data or ../shared/data/real) or one label map")
+    ap.add_argument("target", nargs="?", default=None,
+                    help="a folder of cases (../shared/data or ../shared/data/real) or one label map")
+    ap.add_argument("--trees", action="append", default=[],
+                    help="a folder of SWC trees (mm) or one SWC file: the whole-brain head-CTA population (repeatable)")
+    ap.add_argument("--sample", type=int, default=3, help="trees drawn from each --trees folder (default 3)")
+    ap.add_argument("--all", action="store_true", help="every tree of each --trees folder")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the tree sample and of the scans' noise")
+    ap.add_argument("--no-pictures", action="store_true", help="trees: skip the PNGs")
     ap.add_argument("--out", default="bench_real_out", help="folder of the pictures and per-case JSON")
     ap.add_argument("--cases", default=None, help="comma-separated name prefixes to run (default all)")
     ap.add_argument("--modality", default=None, help="for a single label map: mra, cta, cta-lung")
@@ -183,15 +325,26 @@ def main(argv=None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cases = _cases(Path(args.target), args.modality)
+    cases = _cases(Path(args.target), args.modality) if args.target else []
     if args.cases:
         pre = [c.strip() for c in args.cases.split(",") if c.strip()]
         cases = [c for c in cases if any(c[0].startswith(p) for p in pre)]
-    if not cases:
-        print(f"bench_real: no case found under {args.target}", file=sys.stderr)
+    trees = _tree_cases(args.trees, sample=args.sample, seed=args.seed, all_trees=args.all)
+    if not cases and not trees:
+        print(f"bench_real: no case found under {args.target} {args.trees}", file=sys.stderr)
         return 2
     rows = []
-    print(HEADER)
+    if trees:
+        print(TREE_HEADER)
+        trows = []
+        for name, _kind, spec in trees:
+            row = run_tree(name, spec, out, seed=args.seed, picture=not args.no_pictures)
+            trows.append(row)
+            print(_fmt_tree(row), flush=True)
+        print(_worst_tree(trows), flush=True)
+        rows += trows
+    if cases:
+        print(HEADER)
     for name, kind, spec in cases:
         row = run_case(name, kind, spec, out, levels=args.levels)
         rows.append(row)
