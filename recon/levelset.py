@@ -970,6 +970,8 @@ def _keep_initial_topology(phi: np.ndarray, init_mask: np.ndarray, h, *, min_loo
         alive[0] = False
         lost &= alive[lab]
         del lab
+    if not (lost.any() or gained.any()):     # what was lost was whole components, now gone
+        return {}
     box = _bbox_of(lost | gained, inside.shape, pad=2)
     obj = np.pad(inside[box] | lost[box], 1)
     ph = np.pad(phi[box], 1)
