@@ -515,6 +515,10 @@ def _joint_at(g: VascularGraph, q) -> int:
 
 
 # --------------------------------------------------------------------------- dispatch
+#: The graph file formats :func:`read_graph` reads (:func:`write_graph`: ``.json``, ``.swc``).
+GRAPH_SUFFIXES = (".json", ".swc", ".vtp")
+
+
 def read_graph(path, *, units: str = "mm") -> VascularGraph:
     """Read a graph from ``.json``, ``.swc`` or ``.vtp`` (by extension)."""
     path = Path(path)

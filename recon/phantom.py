@@ -580,16 +580,14 @@ def strip_walls(volume, *, air_level: float = -470.0, erode_mm: float = WALL_MM 
 
 
 # ----------------------------------------------------------------------------- writing
-_VOLUME_SUFFIXES = (".nii.gz", ".nii", ".mha", ".nrrd", ".npz")
-
-
 def _suffix(path) -> str:
-    name = str(path).lower()
-    for s in _VOLUME_SUFFIXES:
-        if name.endswith(s):
-            return s
-    raise InputError(f"volume path {str(path)!r} has an unknown extension; expected one of "
-                     f"{', '.join(_VOLUME_SUFFIXES)}")
+    from .volume import WRITE_SUFFIXES, volume_suffix
+
+    s = volume_suffix(path, write=True)
+    if s is None:
+        raise InputError(f"volume path {str(path)!r} has an unknown extension; expected one of "
+                         f"{', '.join(WRITE_SUFFIXES)}")
+    return s
 
 
 def write_volume(scan: PhantomScan, path) -> None:

@@ -32,7 +32,8 @@ import numpy as np
 
 from .errors import VolumeError
 
-__all__ = ["Volume", "read_volume", "write_volume", "validate_volume", "DIRECTION_REPAIR_TOL"]
+__all__ = ["Volume", "read_volume", "write_volume", "validate_volume", "DIRECTION_REPAIR_TOL", "READ_SUFFIXES",
+           "WRITE_SUFFIXES", "volume_suffix"]
 
 #: Largest ``max |D^T D - I|`` of a direction matrix that :class:`Volume` orthonormalises
 #: instead of refusing. Cosines rounded to 3 decimals (entry errors <= 5e-4) deviate by
@@ -248,8 +249,20 @@ def validate_volume(volume: Volume, *, min_size: int = 2) -> Volume:
 
 
 # --------------------------------------------------------------------------- reading
-_SITK_FILE_EXT = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".dcm", ".vtk", ".img", ".hdr",
-                  ".tif", ".tiff")
+# The one registry of volume file formats (besides a DICOM series folder):
+#: what :func:`read_volume` reads (SimpleITK's image files and our ``.npz``)
+READ_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd", ".dcm", ".vtk", ".img", ".hdr",
+                 ".tif", ".tiff", ".npz")
+#: what :func:`write_volume` writes with its geometry
+WRITE_SUFFIXES = (".nii.gz", ".nii", ".mha", ".nrrd", ".npz")
+_SITK_FILE_EXT = tuple(e for e in READ_SUFFIXES if e != ".npz")
+
+
+def volume_suffix(path, *, write: bool = False) -> str | None:
+    """The volume format suffix ``path`` ends with (``.nii.gz`` before ``.gz``), or None."""
+    name = str(path).lower()
+    return next((e for e in sorted(WRITE_SUFFIXES if write else READ_SUFFIXES, key=len, reverse=True)
+                 if name.endswith(e)), None)
 
 
 def read_volume(path, *, units: str = "mm", validate: bool = True) -> Volume:

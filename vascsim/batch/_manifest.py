@@ -13,7 +13,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from recon.errors import InputError
+from recon.graph_io import GRAPH_SUFFIXES as _GRAPH_SUFFIXES
 from recon.variants import VariantSpec
+from recon.volume import READ_SUFFIXES as _VOLUME_SUFFIXES
 
 #: Every stage of a case, in order; ``load`` and ``variant`` always run.
 STAGES = ("load", "variant", "reconstruct", "mesh", "scene", "harness")
@@ -24,8 +26,6 @@ _USD_FORMATS = ("usd", "usdc", "usdz")
 #: Steps of the harness check when a case does not say (1 s of simulated time at MuJoCo's 1 ms).
 DEFAULT_HARNESS_STEPS = 1000
 
-_GRAPH_SUFFIXES = (".json", ".swc", ".vtp")
-_VOLUME_SUFFIXES = (".nii.gz", ".nii", ".mha", ".mhd", ".nrrd", ".nhdr", ".npz", ".dcm")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 
 SUMMARY_COLUMNS = (
