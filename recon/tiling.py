@@ -758,11 +758,18 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
     swallowed: set[int] = set()
     info = {"joints": len(joint_nodes), "clusters_merged": 0}
 
+    # the clusters change only where a chain is contracted or swallowed: rebuilding them from
+    # every joint at each query made the joint rounds quadratic (a 5 180-branch tree: 9 253
+    # rebuilds, half of its 98 s), so they are cached until the next change
+    cache = {"version": 0, "at": -1, "clusters": None}
+
     def current_clusters():
-        cl: dict[int, list[tuple[int, int]]] = {}
-        for n in joint_nodes:
-            cl.setdefault(cfind(n), []).extend(s for s in sides_at[n] if s[0] not in contracted)
-        return cl
+        if cache["at"] != cache["version"]:
+            cl: dict[int, list[tuple[int, int]]] = {}
+            for n in joint_nodes:
+                cl.setdefault(cfind(n), []).extend(s for s in sides_at[n] if s[0] not in contracted)
+            cache["clusters"], cache["at"] = cl, cache["version"]
+        return cache["clusters"]
 
     def contract(ci):
         ch = chains[ci]
@@ -771,6 +778,7 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
             return False
         cparent[ra] = rb
         contracted.add(ci)
+        cache["version"] += 1
         info["clusters_merged"] += 1
         return True
 
@@ -836,6 +844,7 @@ def _tile(graph: VascularGraph, params: TilingParams, open_ends: bool, windows: 
                     others = [chains[cj] for cj, _ in here if cj != ci and cj not in swallowed]
                     if others and _lies_inside(ch, others):
                         contracted.add(ci)
+                        cache["version"] += 1
                         swallowed.add(ci)
                         changed = True
             if cid not in current_clusters():
