@@ -562,7 +562,6 @@ def _text_encoding(path) -> str:
 
 
 def _atomic_write_text(path, text: str) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    from ._files import atomic_write_text
+
+    atomic_write_text(path, text)
