@@ -34,8 +34,50 @@ def _polydata(vertices, faces):
     return pd
 
 
+def _nice_length(x: float) -> float:
+    """The largest 1, 2 or 5 times a power of ten not above ``x`` (> 0)."""
+    e = np.floor(np.log10(x))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10 ** e <= x:
+            return float(m * 10 ** e)
+    return float(10 ** e)
+
+
+def _scale_bar(ren, length_px: float, label: str, x0: int = 20, y0: int = 20):
+    """A black bar of ``length_px`` pixels with its label, at the viewport's bottom left."""
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+    from vtkmodules.vtkRenderingCore import vtkActor2D, vtkPolyDataMapper2D, vtkTextActor
+
+    pts = vtkPoints()
+    for x, y in ((x0, y0), (x0 + length_px, y0), (x0, y0 - 5), (x0, y0 + 5),
+                 (x0 + length_px, y0 - 5), (x0 + length_px, y0 + 5)):
+        pts.InsertNextPoint(float(x), float(y), 0.0)
+    lines = vtkCellArray()
+    for a, b in ((0, 1), (2, 3), (4, 5)):
+        lines.InsertNextCell(2)
+        lines.InsertCellPoint(a)
+        lines.InsertCellPoint(b)
+    pd = vtkPolyData()
+    pd.SetPoints(pts)
+    pd.SetLines(lines)
+    m = vtkPolyDataMapper2D()
+    m.SetInputData(pd)
+    bar = vtkActor2D()
+    bar.SetMapper(m)
+    bar.GetProperty().SetColor(0.05, 0.05, 0.05)
+    bar.GetProperty().SetLineWidth(3)
+    ren.AddViewProp(bar)
+    t = vtkTextActor()
+    t.SetInput(label)
+    t.GetTextProperty().SetFontSize(16)
+    t.GetTextProperty().SetColor(0.05, 0.05, 0.05)
+    t.SetPosition(float(x0), float(y0 + 9))      # viewport coordinates (the bar's too)
+    ren.AddViewProp(t)
+
+
 def render_surfaces_png(layers, path, *, title: str = "", views=((90.0, 0.0), (15.0, -30.0)),
-                        size_px=(1400, 700)) -> Path:
+                        size_px=(1400, 700), scale_bar: bool = True) -> Path:
     """Render triangle meshes to a PNG, lit, headless.
 
     Parameters
@@ -52,6 +94,9 @@ def render_surfaces_png(layers, path, *, title: str = "", views=((90.0, 0.0), (1
         looks along +y of the LPS frame, i.e. from the front of the patient).
     size_px : (int, int)
         Width and height of the picture.
+    scale_bar : bool
+        A bar of a round length in mm in each view (the views are parallel projections, so the
+        bar holds everywhere in the picture).
 
     Returns
     -------
@@ -109,8 +154,16 @@ def render_surfaces_png(layers, path, *, title: str = "", views=((90.0, 0.0), (1
             cam.SetFocalPoint(*ctr)
             cam.SetPosition(*(ctr + d * 4.0 * max(radius, 1e-3)))
             cam.SetViewUp(0.0, 0.0, 1.0) if abs(d[2]) < 0.95 else cam.SetViewUp(0.0, 1.0, 0.0)
-            cam.SetViewAngle(30.0)
+            cam.ParallelProjectionOn()
+            half_h = 1.1 * max(radius, 1e-3)          # mm from the view's centre to its top
+            w_px, h_px = int(size_px[0]) / n, int(size_px[1])
+            half_h = max(half_h, 1.1 * max(radius, 1e-3) * h_px / w_px)   # the union fits the width too
+            cam.SetParallelScale(half_h)
             ren.ResetCameraClippingRange()
+            if scale_bar:
+                px_per_mm = 0.5 * h_px / half_h
+                L = _nice_length(0.25 * w_px / px_per_mm)
+                _scale_bar(ren, L * px_per_mm, f"{L:g} mm")
             ren.RemoveAllLights()
             for pos, inten in ((d + np.array([0.3, 0.0, 0.5]), 0.9), (-d + np.array([0.0, 0.0, 0.3]), 0.35)):
                 li = vtkLight()
