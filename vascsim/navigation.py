@@ -7,11 +7,15 @@
   ``"end_3"``), by the graph's end name (``graph.attrs["end_names"]``), or a point ``(x, y, z)``
   in the graph's millimetres (projected onto the nearest branch). :func:`reachable_ends` lists the
   ends a wire of a given radius and length can reach; the default target is the farthest of them.
-* :class:`Driver` pushes at the inlet actuator and turns the shaped tip toward the path ahead (at a
-  joint that is the chosen daughter branch), with the stop conditions ``reached`` (the tip is
-  within ``target_tol_mm`` of the target), ``stuck`` (no progress over ``stuck_window_steps``
-  after ``max_retries`` retract-and-turn recoveries), ``escaped`` (a wire point outside the wall
-  by more than the wire radius; see :mod:`vascsim.harness`), ``unstable`` and ``budget``.
+* :class:`Driver` pushes at the inlet actuator (a force-limited speed) and rolls the shaped tip's
+  rest bend toward the path ahead (at a joint: the branch to take), with the stop conditions
+  ``reached`` (the tip within ``target_tol_mm`` of the target, default ``max(2 mm, r)``),
+  ``stuck`` (``max_retries`` recoveries: a wrong turn at a joint or into a vessel off the route,
+  or no progress over ``stuck_window_steps``, each answered by a short retract and a retry with
+  the tip rolled another way, and a route around a place that failed ``site_retries`` times),
+  ``escaped`` (a wire point outside the wall by more than the wire radius; see
+  :mod:`vascsim.harness`), ``unstable`` and ``budget``. :func:`choose_tip` picks a tip shape for
+  a route from its sharpest steered turn (:func:`route_turns`). See ``docs/navigation.md``.
 * :func:`pose_wire_along` sets the wire's joints so that its capsule chain follows a polyline
   (chord by chord), for tests and scripted starts.
 * :func:`stabilise_servos` makes the inlet velocity servos safe to integrate (see there).
