@@ -314,28 +314,8 @@ class ReconstructResult:
 
 
 # --------------------------------------------------------------------------- memory
-def _reset_peak() -> None:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
-
-
-def _peak_rss_mb() -> float | None:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return round(int(line.split()[1]) / 1024.0, 1)
-    except OSError:
-        pass
-    try:
-        import resource
-
-        return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
-    except Exception:  # pragma: no cover
-        return None
+from ._memory import peak_rss_mb as _peak_rss_mb  # noqa: E402
+from ._memory import reset_peak as _reset_peak  # noqa: E402
 
 
 class _Stages:

@@ -5,39 +5,12 @@ from __future__ import annotations
 import contextlib
 import gc
 
+from recon._memory import peak_rss_mb as _peak_mb  # noqa: F401 (the case runner)
+from recon._memory import proc_status_kb as _proc_status_kb
+from recon._memory import reset_peak as _reset_peak  # noqa: F401
+
 
 # =========================================================================== memory
-def _proc_status_kb(key: str) -> int | None:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return None
-
-
-def _reset_peak() -> None:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
-
-
-def _peak_mb() -> float | None:
-    kb = _proc_status_kb("VmHWM")
-    if kb is None:
-        try:
-            import resource
-
-            kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        except Exception:  # pragma: no cover
-            return None
-    return round(kb / 1024.0, 1)
-
-
 def _trim_heap() -> None:
     gc.collect()
     try:
