@@ -18,6 +18,7 @@ worst tube.
 
     python tools/bench_mesh.py --population ../shared/data/brava-trees [--extra F ...]
         [--samples 60000] [--json docs/bench_mesh_population.json] [--pictures docs/mesh_population]
+    python tools/bench_mesh.py --population ../shared/data/brava-trees --large 2 [--json OUT]
 """
 
 from __future__ import annotations
@@ -418,6 +419,43 @@ def run_population(folder, extra, *, samples=60_000, json_out=None, pictures=Non
         Path(json_out).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
 
 
+def run_large(folder, *, copies=1, json_out=None):
+    """Every skeleton of ``folder`` side by side (200 mm apart) as one graph, ``copies`` times:
+    seconds per mesh stage against the graph's size (issue 19's large graphs)."""
+    import time
+
+    import numpy as np
+
+    from recon.graph import VascularGraph
+    from recon.graph_io import read_graph
+    from recon.mesh import mesh_graph
+
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".swc")
+    rows = []
+    for k in range(1, copies + 1):
+        big = VascularGraph()
+        t = 0
+        for _ in range(k):
+            for f in files:
+                g = read_graph(f)
+                off = np.array([200.0 * (t % 10), 200.0 * (t // 10), 0.0])
+                t += 1
+                ids = {n: big.add_node(p + off) for n, p in g.nodes.items()}
+                for b in g.branches.values():
+                    big.add_branch(ids[b.source], ids[b.target], b.points + off, b.radii)
+        big.validate()
+        t0 = time.perf_counter()
+        s = mesh_graph(big, levels=2, check=False)
+        row = {"trees": t, "branches": len(big.branches), "joints": len(big.joints()),
+               "faces_L2": int(s.final.n_faces), "seconds": time.perf_counter() - t0, "stages": s.report["seconds"]}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        del s
+    if json_out:
+        Path(json_out).write_text(json.dumps({"large": rows}, indent=1))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3)
@@ -427,7 +465,12 @@ def main(argv=None):
                     "(default: brava P1, the ICA tree and the vmtk aorta centerline)")
     ap.add_argument("--samples", type=int, default=60_000, help="area-uniform samples per surface (>= 40000)")
     ap.add_argument("--pictures", help="folder for the worst tree's worst joint / tube pictures (PNG)")
+    ap.add_argument("--large", type=int, metavar="K", help="with --population: every tree of DIR side by side "
+                    "as one graph, 1..K copies, seconds per stage (large-graph scaling)")
     args = ap.parse_args(argv)
+    if args.population and args.large:
+        run_large(Path(args.population), copies=args.large, json_out=args.json)
+        return
     if args.population:
         extra = args.extra if args.extra is not None else [
             DATA / "brava" / "P1_whole_brain_BraVa.swc", DATA / "brava" / "example_centerline_ICA.swc",
