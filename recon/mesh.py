@@ -260,13 +260,13 @@ def mesh_graph(graph: VascularGraph, *, levels: int = 2, open_ends: bool = False
         got = sorted(fin["genus"]) if isinstance(fin["genus"], list) else [fin["genus"]]
         report["genus_expected"] = expect
         report["genus_matches_graph"] = got == expect
-        ok = fin["edge_manifold"] and fin["vertex_manifold"] and fin["oriented"] and got == expect
+        ok = fin["edge_manifold"] and fin["vertex_manifold"] and fin["oriented"] and fin["outward"] and got == expect
         ok = ok and (fin["watertight"] or open_ends)
         report["ok"] = bool(ok)
         if not ok:
             raise MeshError(
                 "the surface failed its checks: "
-                + json.dumps({k: fin[k] for k in ("watertight", "edge_manifold", "vertex_manifold", "oriented")})
+                + json.dumps({k: fin[k] for k in ("watertight", "edge_manifold", "vertex_manifold", "oriented", "outward")})
                 + f", genus {_short_list(got)} (total {sum(got)}) vs graph cycles {_short_list(expect)} "
                 f"(total {sum(expect)}) over {len(expect)} components")
     return VesselSurface(g, meshes, ops, bm.sections, report)
