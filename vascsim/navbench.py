@@ -41,7 +41,9 @@ from recon.errors import InputError
 __all__ = ["Anatomy", "population", "build_anatomy_scene", "navigation_targets", "run_target", "run_benchmark",
            "summarise"]
 
-DEFAULT_BRAVA = ("BH0002", "BH0003", "BH0004", "BH0005", "BH0006", "BG0002", "BG05", "BG06", "BG08", "BG09",
+# the benchmark's first ten trees (those with ends within the 160 mm 0.014" wire's reach first, so
+# that --quick's three have targets), then the other ten of ../shared/data/brava-trees
+DEFAULT_BRAVA = ("BH0003", "BG09", "BH0005", "BG05", "BG08", "BH0002", "BH0004", "BH0006", "BG0002", "BG06",
                  "BG10", "BG11", "BG13", "BG15", "BG0020", "BH0008", "BH0009", "BH0011", "BH0014", "BH0015")
 
 
