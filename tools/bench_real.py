@@ -201,7 +201,70 @@ def _where_extra(res, truth) -> dict:
                               [g.branches[b].radii for b in comps[i][1]]))), 3),
                           "at_mm": [round(float(v), 1) for v in p[len(p) // 2]]})
         info["extra_components"] = extra[:10]
+    info["links"] = _links(res.graph, truth)
     return info
+
+
+def _links(g, truth, *, max_links: int = 20) -> list:
+    """The branches of our cycles that join two vessels which the traced tree joins only far
+    away (the tree's path between the SWC samples nearest the branch's ends is more than
+    3 times their distance + 5 mm): each with its length, radius, the share of it inside the
+    truth mask (1.0: the truth's own tubes overlap there, a loop the mask counts too; less: a
+    bridge across a gap of the truth, ours) and how far out of the true lumen (the round
+    cones' union) it goes at most."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+    from scipy.spatial import cKDTree
+
+    from recon import label_eval as LE
+    from recon.lumen import lumen_sdf
+
+    s = truth.samples
+    xyz, par = np.asarray(s["xyz"], float), np.asarray(s["parent"])
+    c = np.nonzero(par >= 0)[0]
+    w = np.linalg.norm(xyz[c] - xyz[par[c]], axis=1) + 1e-9
+    G = coo_matrix((w, (c, par[c])), shape=(len(xyz), len(xyz))).tocsr()
+    kd = cKDTree(xyz)
+    m = np.asarray(truth.label.array) > 0
+    comps = g.components()
+    out = []
+    for _nodes, bids in comps:
+        if not bids:
+            continue
+        for b in bids:  # a branch lies on a cycle when the component stays connected without it
+            br = g.branches[b]
+            if br.source == br.target:
+                on_cycle = True
+            else:
+                adj = {}
+                for o in bids:
+                    if o != b:
+                        ob = g.branches[o]
+                        adj.setdefault(ob.source, []).append(ob.target)
+                        adj.setdefault(ob.target, []).append(ob.source)
+                seen, stack = {br.source}, [br.source]
+                while stack:
+                    for v in adj.get(stack.pop(), []):
+                        if v not in seen:
+                            seen.add(v)
+                            stack.append(v)
+                on_cycle = br.target in seen
+            if not on_cycle:
+                continue
+            p = np.asarray(br.points, float)
+            ia, ib = kd.query(p[0])[1], kd.query(p[-1])[1]
+            geo = float(dijkstra(G, directed=False, indices=int(ia), limit=1e4)[ib])
+            eu = float(np.linalg.norm(xyz[ia] - xyz[ib]))
+            if not geo > 3.0 * eu + 5.0:
+                continue
+            inside = float(np.mean(LE._inside(truth.label, m, p)))
+            out_mm = round(float(np.max(lumen_sdf(p, truth.lumen))), 3)  # deepest point outside the true lumen
+            out.append({"branch": int(b), "length_mm": round(br.length, 2),
+                        "median_radius_mm": round(float(np.median(br.radii)), 3),
+                        "inside_mask": round(inside, 3), "tree_path_mm": round(geo, 1), "apart_mm": round(eu, 2),
+                        "outside_lumen_mm": out_mm, "at_mm": [round(float(v), 1) for v in p[len(p) // 2]]})
+    out.sort(key=lambda d: d["inside_mask"])
+    return out[:max_links]
 
 
 def run_tree(name, spec, out: Path, *, seed: int = 0, picture: bool = True) -> dict:
