@@ -88,9 +88,18 @@ def test_report_states_the_checks(y_scene):
     assert (out / "assets" / "vessel_surface.obj").is_file()
 
 
-@pytest.mark.parametrize("make,wire", [(straight_tube, "0.035"), (y_bifurcation, "0.018"), (loop, "0.014")],
+# A plain push (the build's check, no navigation) with the solid-core 0.014" (its shaft's EI to the
+# tip): the tapered navigation preset bows under a plain push around the loop (path per push 0.63),
+# which says nothing about the scene; docs/navigation.md has that preset's side effects.
+SOLID_014 = {"distal_length_mm": 0.0, "push_force_max_n": 0.2}
+
+
+@pytest.mark.parametrize("make,wire", [(straight_tube, "0.035"), (y_bifurcation, "0.018"), (loop, "0.014-solid")],
                          ids=["tube", "Y", "loop"])
 def test_pushed_wire_stays_in_the_lumen(make, wire, tmp_path):
+    from scenes.guidewire import wire_preset
+
+    wire = wire_preset("0.014", **SOLID_014) if wire == "0.014-solid" else wire
     g = make()
     rep = build_scene(g, mesh_graph(g, levels=2), tmp_path, formats=("mjcf",), wire=wire,
                       params=SceneParams(push_steps=1500, push_speed_m_s=0.02))

@@ -48,10 +48,18 @@ def test_a_thin_wire_stalled_in_a_narrow_vessel_is_inside(tmp_path):
     """A 0.014" wire (0.36 mm) stalls in a 0.4 mm wide S-curve; the wire not yet pushed in sags
     under gravity and bows several inlet radii off the axis, in free space behind the short
     sheath. The push check took those points for the wire out of the vessel (inside false)."""
+    from scenes.build import build_scene
+    from scenes.guidewire import wire_preset
+
     s = np.linspace(0.0, 25.0, 60)
     pts = np.c_[s, 2.0 * np.sin(s / 3.0) * (s > 3), np.zeros_like(s)]
-    rc, o = _scene(tmp_path, _swc(tmp_path / "narrow.swc", pts, np.full(len(s), 0.2)), "--wire", "0.014")
-    assert rc == 0
+    # the solid-core 0.014" that stalls at the S-curve's first bend (the tapered navigation preset
+    # goes into it, where its 2 mm segments cannot lie inside a 0.4 mm wide S: docs/navigation.md)
+    wire = wire_preset("0.014", distal_length_mm=0.0, push_force_max_n=0.2)
+    g = read_graph(_swc(tmp_path / "narrow.swc", pts, np.full(len(s), 0.2)))
+    o = tmp_path / "scene"
+    o.mkdir()
+    build_scene(g, None, o, formats=("mjcf",), wire=wire)
     push = _good_scene(o)["push"]
     assert push["stable"] and push["inside"], push
     assert push["max_excursion_mm"] <= push["tolerance_mm"]
