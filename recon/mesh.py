@@ -395,22 +395,39 @@ def write_mesh_outputs(surface: VesselSurface, out_dir, *, picture: bool = True)
     paths["graph"] = out / "graph.json"
     write_graph_json(surface.graph, paths["graph"])
     if picture:
-        from .render import render_mesh_png
-
         paths["png"] = out / "surface.png"
-        k = min(len(surface.levels) - 1, 2)
-        render_mesh_png(surface.levels[k], paths["png"], title=f"vascsim surface (L{k})")
+        surface.report["picture"] = _surface_picture(surface, paths["png"])
     surface.report.setdefault("seconds", {})["write"] = round(time.perf_counter() - t0, 4)
     paths["report"] = out / "mesh_report.json"
-    paths["report"].write_text(json.dumps(surface.report, indent=1, default=_json_default))
+    from ._files import atomic_write_text
+    from ._json import dumps
+
+    atomic_write_text(paths["report"], dumps(surface.report))
     return {k: str(v) for k, v in paths.items()}
 
 
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+#: the picture shows the finest level with at most this many triangles (a million-triangle L2
+#: looks the same as its L1 at picture size, and takes 4x longer to draw)
+PICTURE_MAX_TRIANGLES = 400_000
+
+
+def _surface_picture(surface, path) -> dict:
+    """``surface.png``: lit and shaded by VTK offscreen, two views with scale bars; where no
+    offscreen GL context can be made, the matplotlib drawing of :mod:`recon.render`."""
+    tris = [len(m.triangulate()[0]) if k else 0 for k, m in enumerate(surface.levels)]
+    k = max([j for j in range(len(surface.levels)) if j == 0 or tris[j] <= PICTURE_MAX_TRIANGLES])
+    mesh = surface.levels[k]
+    g = surface.graph.summary()
+    title = (f"vascsim surface L{k}: {g.get('branches', '?')} branches, {g.get('cycles', 0)} cycles, "
+             f"{mesh.n_faces} faces")
+    try:
+        from .render_vtk import render_surfaces_png
+
+        tri, _ = mesh.triangulate()
+        render_surfaces_png([{"vertices": mesh.vertices, "faces": tri}], path, title=title)
+        return {"renderer": "vtk", "level": k}
+    except Exception as e:  # noqa: BLE001 (no offscreen GL here: the plain drawing, and why)
+        from .render import render_mesh_png
+
+        render_mesh_png(mesh, path, title=title)
+        return {"renderer": "matplotlib", "level": k, "vtk_error": f"{type(e).__name__}: {e}"[:300]}

@@ -216,6 +216,13 @@ def test_cli_mesh_writes_every_output(tmp_path, shared_data):
         lv = rep["per_level"][k]
         assert lv["watertight"] and lv["manifold"] and lv["euler"] == 2 and lv["genus"] == [0]
     assert "base_mesh" in rep["seconds"]
+    # the picture: lit by VTK offscreen (this machine has EGL), the finest level that fits the budget
+    from PIL import Image
+
+    assert rep["picture"]["renderer"] == "vtk", rep["picture"]
+    assert rep["picture"]["level"] == 2          # the ICA tree's L2 is small
+    im = np.asarray(Image.open(out / "surface.png").convert("RGB"), float)
+    assert im.shape[1] > im.shape[0] and (im.std(axis=(0, 1)) > 10).all()   # not a blank page
     # refuses to overwrite without --force, leaves the folder as it was
     before = sorted(p.name for p in out.iterdir())
     assert main(["mesh", str(shared_data / "brava" / "example_centerline_ICA.swc"), "--out", str(out)]) == 2
