@@ -267,8 +267,9 @@ def _links(g, truth, *, max_links: int = 20) -> list:
     return out[:max_links]
 
 
-def run_tree(name, spec, out: Path, *, seed: int = 0, picture: bool = True) -> dict:
-    """One traced tree as a head CTA: voxelise, scan, reconstruct (no mesh), score, picture."""
+def run_tree(name, spec, out: Path, *, seed: int = 0, picture: bool = True, thin_vessel_sd="default") -> dict:
+    """One traced tree as a head CTA: voxelise, scan, reconstruct (no mesh), score, picture.
+    ``thin_vessel_sd``: the level set's thin-vessel completion (``"default"``, a number, None = off)."""
     import resource
 
     from recon import label_eval as LE
@@ -282,7 +283,11 @@ def run_tree(name, spec, out: Path, *, seed: int = 0, picture: bool = True) -> d
     scan = scan_tree(truth, model="cta", seed=seed)
     row["voxelise_scan_seconds"] = round(time.perf_counter() - t0, 2)
     t0 = time.perf_counter()
-    res = reconstruct(scan, ReconstructParams(mesh_levels=None))
+    p = ReconstructParams(mesh_levels=None)
+    if thin_vessel_sd != "default":
+        p = replace(p, levelset=replace(p.levelset, thin_vessel_sd=thin_vessel_sd))
+        row["thin_vessel_sd"] = thin_vessel_sd
+    res = reconstruct(scan, p)
     row["wall_seconds"] = round(time.perf_counter() - t0, 2)
     del scan
     row.update(score_tree(res, truth, surface=True))
@@ -379,6 +384,8 @@ def main(argv=None) -> int:
     ap.add_argument("--all", action="store_true", help="every tree of each --trees folder")
     ap.add_argument("--seed", type=int, default=0, help="seed of the tree sample and of the scans' noise")
     ap.add_argument("--no-pictures", action="store_true", help="trees: skip the PNGs")
+    ap.add_argument("--thin-vessel-sd", default="default",
+                    help="trees: the level set's thin-vessel completion, noise SDs or 'off' (default: the library's)")
     ap.add_argument("--out", default="bench_real_out", help="folder of the pictures and per-case JSON")
     ap.add_argument("--cases", default=None, help="comma-separated name prefixes to run (default all)")
     ap.add_argument("--modality", default=None, help="for a single label map: mra, cta, cta-lung")
@@ -401,7 +408,9 @@ def main(argv=None) -> int:
         print(TREE_HEADER)
         trows = []
         for name, _kind, spec in trees:
-            row = run_tree(name, spec, out, seed=args.seed, picture=not args.no_pictures)
+            tv = args.thin_vessel_sd
+            tv = "default" if tv == "default" else (None if tv == "off" else float(tv))
+            row = run_tree(name, spec, out, seed=args.seed, picture=not args.no_pictures, thin_vessel_sd=tv)
             trows.append(row)
             print(_fmt_tree(row), flush=True)
         print(_worst_tree(trows), flush=True)
