@@ -217,7 +217,7 @@ FAST = ["BH0003.swc", "BH0005.swc", "BH0006.swc"]
 ALL = ["BG0002.swc", "BG0020.swc", "BG05.swc", "BG06.swc", "BG08.swc", "BG09.swc", "BG10.swc", "BG11.swc",
        "BG13.swc", "BG15.swc", "BH0002.swc", "BH0003.swc", "BH0004.swc", "BH0005.swc", "BH0006.swc",
        "BH0008.swc", "BH0009.swc", "BH0011.swc", "BH0014.swc", "BH0015.swc"]
-# bounds reached by every tree of brava-trees/ in docs/bench_mesh_population.json (worst tree:
+# bounds reached by every tree of brava-trees/ in docs/results/mesh/population.json (worst tree:
 # to the lumen RMS 0.192 / P99 0.897 mm, from it 1.123 / 6.71 mm), with room for the sampling;
 # they are not the targets (RMS 0.1, P99 0.5), which the siphons miss: docs/benchmarks.md
 BOUNDS = {"to_rms": 0.22, "to_p99": 1.0, "from_rms": 1.25, "from_p99": 7.5, "ends_rms": 0.16}

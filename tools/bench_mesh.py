@@ -17,7 +17,7 @@ named with what the skeleton has where its error is largest, and pictures of its
 worst tube.
 
     python tools/bench_mesh.py --population ../shared/data/brava-trees [--extra F ...]
-        [--samples 60000] [--json docs/bench_mesh_population.json] [--pictures docs/mesh_population]
+        [--samples 60000] [--json docs/results/mesh/population.json] [--pictures docs/mesh_population]
     python tools/bench_mesh.py --population ../shared/data/brava-trees --large 2 [--json OUT]
 """
 
