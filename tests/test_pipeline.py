@@ -103,3 +103,19 @@ def test_bad_inputs_are_one_line():
 
         reconstruct_params_for(vol, length_scale="wide")
     assert os.environ.get("MUJOCO_GL") == "egl" or os.environ.get("MUJOCO_GL")
+
+
+def test_a_runs_last_frame_is_a_lit_picture(yscene, tmp_path):
+    """The benchmark's failure pictures: VTK offscreen, the vessel around the wire, the wire and
+    the route as tubes (this machine renders with EGL)."""
+    from PIL import Image
+
+    from vascsim._pictures import render_frame_png, tube_mesh
+
+    run = vascsim.navigate(yscene, steps=300)
+    out = render_frame_png(run, tmp_path / "frame.png", title="Y")
+    im = np.asarray(Image.open(out).convert("RGB"), float)
+    assert im.shape == (600, 1200, 3) and (im.std(axis=(0, 1)) > 10).all()
+    V, F = tube_mesh(np.linspace([0, 0, 0], [10, 0, 0], 5), 1.0, sides=8)
+    assert len(V) == 5 * 8 + 2 and F.max() < len(V)
+    assert np.allclose(np.linalg.norm(V[:40, 1:], axis=1), 1.0)       # on the tube's radius

@@ -205,14 +205,21 @@ def run_target(scene, target: dict, *, mode: str = "query", steps: int = 12000, 
     if not reached:
         row["cause"] = failure_cause(row)
         if frame_png is not None:
-            try:   # matplotlib: no GL context in a worker process
-                from PIL import Image
+            try:   # VTK offscreen (EGL works in a worker process, MuJoCo's context may not)
+                from ._pictures import render_frame_png
 
-                img = _render_matplotlib(res, np.array([len(res.frames_qpos) - 1]), (640, 480))
-                Image.fromarray(img).save(frame_png)
+                render_frame_png(res, frame_png, title=f"end {row.get('node', '')}: "
+                                                       f"{row['cause'][:90]}")
                 row["frame_png"] = str(frame_png)
-            except Exception as e:  # noqa: BLE001 (a picture is a bonus)
-                row["frame_png"] = f"not drawn: {type(e).__name__}"
+            except Exception:  # noqa: BLE001 (no offscreen GL: the plain drawing)
+                try:
+                    from PIL import Image
+
+                    img = _render_matplotlib(res, np.array([len(res.frames_qpos) - 1]), (640, 480))
+                    Image.fromarray(img).save(frame_png)
+                    row["frame_png"] = str(frame_png)
+                except Exception as e:  # noqa: BLE001 (a picture is a bonus)
+                    row["frame_png"] = f"not drawn: {type(e).__name__}"
     return row
 
 
