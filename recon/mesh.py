@@ -10,11 +10,12 @@ from __future__ import annotations
 import json
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ._params import check_param_types, params_from_dict  # noqa: F401 (check_param_types: reconstruct)
 from .errors import InputError, MeshError
 from .graph import VascularGraph
 from .sections import SectionParams
@@ -91,67 +92,7 @@ class MeshParams:
 
 
 def _dc_from(cls, d, name):
-    if isinstance(d, cls):
-        return d
-    if not isinstance(d, dict):
-        raise InputError(f"[{name}] parameters: expected a table of parameters, got {d!r}")
-    names = {f.name for f in fields(cls)}
-    bad = sorted(set(d) - names)
-    if bad:
-        raise InputError(f"[{name}] parameters: unknown keys {bad}; expected some of {sorted(names)}")
-    return replace(cls(), **check_param_types(cls, d, name, skip=("sections",)))
-
-
-_TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string",
-               "tuple": "a list"}
-
-
-def check_param_types(cls, d: dict, name: str, *, skip=()) -> dict:
-    """``d`` (parameters of dataclass ``cls``) with each value checked against its field's type.
-
-    Booleans are refused where a number is expected (``True`` is an ``int`` in Python), strings
-    and tables where a number or a flag is, NaN and infinities everywhere; an integral float
-    where an integer is expected becomes that integer, an integer where a float is expected a
-    float. Fields annotated ``X | None`` also take None. Other annotations are not checked.
-
-    Raises
-    ------
-    InputError
-        One line naming ``[name] key``, the value and the expected type.
-    """
-    ann = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-           for f in fields(cls)}
-    out = dict(d)
-    for key, v in d.items():
-        if key in skip or key not in ann:
-            continue
-        kinds = [t.strip() for t in ann[key].split("|")]
-        if v is None and "None" in kinds:
-            continue
-        kind = next((k for k in kinds if k in _TYPE_WORDS), None)
-        if kind is None:
-            continue
-        ok = False
-        if kind == "bool":
-            ok = isinstance(v, (bool, np.bool_))
-            v = bool(v) if ok else v
-        elif kind == "int":
-            if isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)):
-                ok, v = True, int(v)
-            elif isinstance(v, (float, np.floating)) and np.isfinite(v) and float(v).is_integer():
-                ok, v = True, int(v)
-        elif kind == "float":
-            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)):
-                ok, v = bool(np.isfinite(v)), float(v)
-        elif kind == "str":
-            ok = isinstance(v, str)
-        elif kind == "tuple":
-            ok = isinstance(v, (list, tuple))
-        if not ok:
-            want = _TYPE_WORDS[kind] + (" or left out (None)" if "None" in kinds else "")
-            raise InputError(f"[{name}] {key} = {v!r}: expected {want}")
-        out[key] = v
-    return out
+    return params_from_dict(cls, d, name, skip=("sections",))
 
 
 def _short_list(v, n: int = 8) -> str:

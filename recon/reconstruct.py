@@ -44,7 +44,7 @@ from .enhance import EnhanceParams
 from .errors import InputError, MeshError, VolumeError
 from .graph import VascularGraph
 from .levelset import LevelSetParams
-from .mesh import check_param_types
+from ._params import check_param_types
 from .radius import RadiusParams, coverage_from_phi
 from .skeleton import SkeletonParams
 from .volume import Volume, validate_volume

@@ -66,6 +66,14 @@ class SceneParams:
     mjcf_part_elements: int | None = PART_ELEMENTS
     sheath_length_mm: float | None = None
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneParams":
+        """From a ``[scene]`` table, with ``[scene.proxies]`` and ``[scene.options]`` nested;
+        unknown keys and wrong types raise :class:`InputError` naming them."""
+        from recon._params import params_from_dict
+
+        return params_from_dict(cls, d, "scene")
+
 
 def scene_ends(graph, sections) -> dict:
     """Vessel ends (nodes of degree 1): node -> dict(point, tangent (outward), radius, branch, side)."""

@@ -192,6 +192,10 @@ def _check_config(cfg: dict, where: str) -> None:
             MeshParams.from_dict(mesh)
         if scene is not None and not isinstance(scene, dict):
             raise InputError(f"[scene] must be a table, got {scene!r}")
+        if scene is not None:
+            from scenes.build import SceneParams
+
+            SceneParams.from_dict(scene)      # unknown keys and wrong types before any work
         if cfg:
             from recon.reconstruct import ReconstructParams
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from recon.errors import InputError
-
 from ._manifest import _USD_FORMATS, DEFAULT_HARNESS_STEPS, CaseSpec
 
 # =========================================================================== stages
@@ -129,25 +127,11 @@ def _stage_scene(c: _Case) -> str:
     formats = list(s.formats)
     note = ""
     kw = dict(s.config.get("scene", {}))
-    if isinstance(kw.get("proxies"), dict) or isinstance(kw.get("options"), dict):
-        from scenes.mjcf import SceneOptions
-        from scenes.proxies import ProxyParams
-
-        try:
-            if isinstance(kw.get("proxies"), dict):
-                kw["proxies"] = ProxyParams(**kw["proxies"])
-            if isinstance(kw.get("options"), dict):
-                kw["options"] = SceneOptions(**kw["options"])
-        except TypeError as e:
-            raise InputError(f"[scene.proxies]/[scene.options] parameters: {e}") from None
     if s.push_steps is not None:
         kw["push_steps"] = s.push_steps
     if s.inlet is not None:
         kw["inlet_node"] = s.inlet
-    try:
-        params = SceneParams(**kw)
-    except TypeError as e:
-        raise InputError(f"[scene] parameters: {e}") from None
+    params = SceneParams.from_dict(kw)
     wire = s.wire
     if wire is not None and not c.graph.ends():
         wire = None
