@@ -27,7 +27,6 @@ Definitions (also in ``docs/navigation.md``):
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -344,16 +343,10 @@ def summarise(runs: list[dict]) -> dict:
 
 
 def write_json(result: dict, path) -> None:
-    def default(o):
-        if isinstance(o, np.integer):
-            return int(o)
-        if isinstance(o, np.floating):
-            return float(o)
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        return str(o)
+    from recon._files import atomic_write_text
+    from recon._json import dumps
 
-    Path(path).write_text(json.dumps(result, indent=1, default=default), encoding="utf-8")
+    atomic_write_text(path, dumps(result))
 
 
 def _finite(x) -> bool:

@@ -572,18 +572,11 @@ def write_run(result: RunResult, out_dir, *, png: bool = True, usd: bool = True)
         files["png"] = "frames.png"
         s["png_renderer"] = how
     s["files"] = files
-    (out / "summary.json").write_text(json.dumps(s, indent=1, default=_json_default), encoding="utf-8")
+    from recon._files import atomic_write_text
+    from recon._json import dumps
+
+    atomic_write_text(out / "summary.json", dumps(s))
     return s
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def write_run_usd(result: RunResult, path) -> Path:
